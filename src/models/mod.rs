@@ -1,0 +1,3 @@
+//! The models, one file (or folder) each.
+
+pub mod dinov2;

@@ -1,0 +1,34 @@
+//! `nn.LayerNorm` over the last dimension.
+
+use burn::module::{Module, Param};
+use burn::tensor::Tensor;
+
+use crate::checkpoint::Weights;
+use crate::error::Result;
+
+/// Layer normalisation with learned scale and shift (biased variance, eps inside the root, as PyTorch).
+#[derive(Module, Debug)]
+pub struct LayerNorm {
+    /// Scale, `[d]`.
+    pub weight: Param<Tensor<1>>,
+    /// Shift, `[d]`.
+    pub bias: Param<Tensor<1>>,
+    /// Added to the variance.
+    pub eps: f64,
+}
+
+impl LayerNorm {
+    /// Loads `{prefix}.weight` and `{prefix}.bias`, both `[d]`.
+    pub fn load(w: &mut Weights, prefix: &str, d: usize, eps: f64) -> Result<Self> {
+        Ok(LayerNorm {
+            weight: Param::from_tensor(w.tensor(&format!("{prefix}.weight"), [d])?),
+            bias: Param::from_tensor(w.tensor(&format!("{prefix}.bias"), [d])?),
+            eps,
+        })
+    }
+
+    /// Normalises the last dimension.
+    pub fn forward<const D: usize>(&self, x: Tensor<D>) -> Tensor<D> {
+        burn::tensor::module::layer_norm(x, self.weight.val(), Some(self.bias.val()), self.eps)
+    }
+}

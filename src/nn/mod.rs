@@ -1,0 +1,10 @@
+//! Layers shared by the models: each loads itself from PyTorch-named weights.
+
+pub mod activation;
+pub mod interpolate;
+pub mod layer_norm;
+pub mod linear;
+
+pub use activation::Activation;
+pub use layer_norm::LayerNorm;
+pub use linear::Linear;

@@ -1,0 +1,67 @@
+//! Helpers shared by the integration tests.
+#![allow(dead_code)]
+
+use std::path::{Path, PathBuf};
+
+use burn::tensor::Device;
+use lastmeter::checkpoint::TensorFile;
+
+/// `tests/fixtures/<model>`.
+pub fn fixture_root(model: &str) -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("tests").join("fixtures").join(model)
+}
+
+/// Every case directory of a model's fixtures, sorted.
+pub fn cases(model: &str) -> Vec<PathBuf> {
+    let root = fixture_root(model);
+    let mut v: Vec<PathBuf> = std::fs::read_dir(&root)
+        .unwrap_or_else(|e| panic!("{}: {e}", root.display()))
+        .map(|e| e.unwrap().path())
+        .filter(|p| p.join("case.json").exists())
+        .collect();
+    v.sort();
+    assert!(!v.is_empty(), "no fixtures under {}", root.display());
+    v
+}
+
+/// The CPU and GPU devices compiled into this test build, with their parity bars
+/// relative to the CPU bar `cpu_tol` (wgpu gets 10x, as the issues set it).
+pub fn devices(cpu_tol: f32) -> Vec<(&'static str, Device, f32)> {
+    let mut v = Vec::new();
+    #[cfg(feature = "flex")]
+    v.push(("flex", Device::flex(), cpu_tol));
+    #[cfg(feature = "ndarray")]
+    v.push(("ndarray", lastmeter::device::ndarray(), cpu_tol));
+    #[cfg(feature = "wgpu")]
+    v.push(("wgpu", lastmeter::device::parse("wgpu").unwrap(), cpu_tol * 10.0));
+    v
+}
+
+/// INTERFACES.md's error: max |got - expected| / max(1, max |expected|).
+pub fn rel_err(got: &[f32], expected: &[f32]) -> f32 {
+    assert_eq!(got.len(), expected.len());
+    let scale = expected.iter().fold(1.0f32, |m, x| m.max(x.abs()));
+    let diff = got.iter().zip(expected).fold(0.0f32, |m, (a, b)| m.max((a - b).abs()));
+    if got.iter().any(|x| !x.is_finite()) { f32::INFINITY } else { diff / scale }
+}
+
+/// Compares every tensor of `expected` with the same name in `got`; returns the
+/// worst relative error, panicking on a missing tensor or a shape mismatch.
+pub fn compare_files(got: &Path, expected: &Path) -> Vec<(String, f32)> {
+    let mut got = TensorFile::open(got).unwrap();
+    let mut exp = TensorFile::open(expected).unwrap();
+    let mut out = Vec::new();
+    for key in exp.remaining() {
+        let e = exp.take(&key, &[]).unwrap();
+        let g = got.take(&key, &[]).unwrap_or_else(|err| panic!("{err}"));
+        assert_eq!(g.shape, e.shape, "{key}: shape");
+        out.push((key, rel_err(&g.to_f32().unwrap(), &e.to_f32().unwrap())));
+    }
+    assert!(got.remaining().is_empty(), "unexpected outputs {:?}", got.remaining());
+    out
+}
+
+/// A fresh temporary directory.
+pub fn tempdir() -> tempfile::TempDir {
+    tempfile::tempdir().unwrap()
+}

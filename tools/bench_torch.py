@@ -1,0 +1,55 @@
+#!/usr/bin/env python3
+"""PyTorch baselines for the criterion benches, same machine, same model sizes.
+
+    python tools/bench_torch.py dinov2 [--threads N] [--runs 10]
+
+Prints the median and min wall time of a no_grad forward (after warm-up),
+f32 on CPU, torch.set_num_threads = cores unless --threads says otherwise.
+"""
+
+import argparse
+import os
+import statistics
+import time
+
+import torch
+
+
+def dinov2_case():
+    from transformers import Dinov2WithRegistersConfig, Dinov2WithRegistersModel
+
+    cfg = Dinov2WithRegistersConfig(
+        hidden_size=1024, num_hidden_layers=24, num_attention_heads=16, patch_size=14, image_size=518,
+        num_register_tokens=4, layer_norm_eps=1e-6,
+    )
+    model = Dinov2WithRegistersModel(cfg).eval()
+    x = torch.randn(1, 3, 476, 476)
+    return "dinov2 vitl14_reg4_476_forward", lambda: model(pixel_values=x)
+
+
+CASES = {"dinov2": dinov2_case}
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("case", choices=sorted(CASES))
+    ap.add_argument("--threads", type=int, default=os.cpu_count())
+    ap.add_argument("--runs", type=int, default=10)
+    ap.add_argument("--warmup", type=int, default=2)
+    args = ap.parse_args()
+    torch.set_num_threads(args.threads)
+    name, fn = CASES[args.case]()
+    times = []
+    with torch.no_grad():
+        for _ in range(args.warmup):
+            fn()
+        for _ in range(args.runs):
+            t = time.perf_counter()
+            fn()
+            times.append(time.perf_counter() - t)
+    print(f"{name}: torch {torch.__version__}, {args.threads} threads, {args.runs} runs: "
+          f"median {statistics.median(times) * 1e3:.1f} ms, min {min(times) * 1e3:.1f} ms")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,41 @@
+#!/usr/bin/env python3
+"""Writes the parity fixtures under tests/fixtures/<model>/<case>/.
+
+Each case is a seeded random model built by transformers from a small config
+(every parameter re-randomised, LayerNorms, layer scales and biases included),
+saved with save_pretrained, plus the forward inputs and the expected outputs.
+
+    python tools/make_fixtures.py                   # all committed fixtures
+    python tools/make_fixtures.py --model dinov2    # one model
+    python tools/make_fixtures.py --full DIR        # full-size DINOv2 case (not committed; see tests)
+"""
+
+import argparse
+import os
+import sys
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+
+from fixtures import dinov2  # noqa: E402
+
+MODELS = {"dinov2": dinov2}
+ROOT = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "tests", "fixtures")
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--model", choices=sorted(MODELS), action="append", help="only these models (default: all)")
+    ap.add_argument("--out", default=ROOT, help="fixture root (default: tests/fixtures)")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--full", metavar="DIR", help="write the full-size DINOv2 case to DIR instead")
+    args = ap.parse_args()
+    if args.full:
+        dinov2.make_full(args.full, args.seed)
+        return
+    for name in args.model or sorted(MODELS):
+        MODELS[name].make_all(os.path.join(args.out, name), args.seed)
+        print(f"wrote {os.path.join(args.out, name)}")
+
+
+if __name__ == "__main__":
+    main()
