@@ -12,6 +12,8 @@ use crate::error::{Error, Result};
 pub enum ModelKind {
     /// DINOv2 with registers.
     Dinov2,
+    /// OWLv2 open-vocabulary detection.
+    Owlv2,
 }
 
 /// Runs `model` from `checkpoint` on the tensors of `inputs` and writes its
@@ -20,6 +22,7 @@ pub fn run(model: ModelKind, checkpoint: &Path, inputs: &Path, output: &Path, de
     let inputs = TensorFile::open(inputs)?;
     let outputs = match model {
         ModelKind::Dinov2 => crate::models::dinov2::infer(checkpoint, inputs, device)?,
+        ModelKind::Owlv2 => crate::models::owlv2::infer(checkpoint, inputs, device)?,
     };
     write_safetensors(output, &outputs)
 }

@@ -2,6 +2,8 @@
 """PyTorch baselines for the criterion benches, same machine, same model sizes.
 
     python tools/bench_torch.py dinov2 [--threads N] [--runs 10]
+    python tools/bench_torch.py owlv2        # vision tower + heads at 960
+    python tools/bench_torch.py owlv2_text   # text tower, one prompt
 
 Prints the median and min wall time of a no_grad forward (after warm-up),
 f32 on CPU, torch.set_num_threads = cores unless --threads says otherwise.
@@ -27,7 +29,43 @@ def dinov2_case():
     return "dinov2 vitl14_reg4_476_forward", lambda: model(pixel_values=x)
 
 
-CASES = {"dinov2": dinov2_case}
+def _owlv2_base():
+    from transformers import Owlv2Config, Owlv2ForObjectDetection
+
+    cfg = Owlv2Config(text_config={}, vision_config=dict(image_size=960, patch_size=16))
+    model = Owlv2ForObjectDetection(cfg).eval()
+    # "a photo of a chair", padded to 16 tokens with "!" (id 0), as OWLv2's processor does.
+    ids = torch.tensor([[49406, 320, 1125, 539, 320, 4269, 49407] + [0] * 9])
+    mask = (torch.arange(16) < 7).long()[None]
+    return model, ids, mask
+
+
+def owlv2_case():
+    """Vision tower + heads on one 960x960 image, text embeddings computed once (as benches/owlv2.rs)."""
+    model, ids, mask = _owlv2_base()
+    x = torch.randn(1, 3, 960, 960)
+    with torch.no_grad():
+        query_embeds = model.owlv2.get_text_features(input_ids=ids, attention_mask=mask).pooler_output
+        query_embeds = query_embeds / torch.linalg.norm(query_embeds, dim=-1, keepdim=True)
+    query_mask = ids[None, :, 0] > 0
+
+    def run():
+        feature_map = model.image_embedder(pixel_values=x)[0]
+        b, h, w, d = feature_map.shape
+        feats = feature_map.reshape(b, h * w, d)
+        logits = model.class_predictor(feats, query_embeds[None], query_mask)[0]
+        return logits, model.box_predictor(feats, feature_map), model.objectness_predictor(feats)
+
+    return "owlv2 base16_960_vision_heads", run
+
+
+def owlv2_text_case():
+    """The text tower (+ projection) on one 16-token prompt."""
+    model, ids, mask = _owlv2_base()
+    return "owlv2 base16_text_one_prompt", lambda: model.owlv2.get_text_features(input_ids=ids, attention_mask=mask)
+
+
+CASES = {"dinov2": dinov2_case, "owlv2": owlv2_case, "owlv2_text": owlv2_text_case}
 
 
 def main():

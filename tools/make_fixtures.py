@@ -8,6 +8,7 @@ saved with save_pretrained, plus the forward inputs and the expected outputs.
     python tools/make_fixtures.py                   # all committed fixtures
     python tools/make_fixtures.py --model dinov2    # one model
     python tools/make_fixtures.py --full DIR        # full-size DINOv2 case (not committed; see tests)
+    python tools/make_fixtures.py --model owlv2 --full DIR   # full-size OWLv2 case
 """
 
 import argparse
@@ -16,9 +17,9 @@ import sys
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
-from fixtures import dinov2  # noqa: E402
+from fixtures import dinov2, owlv2  # noqa: E402
 
-MODELS = {"dinov2": dinov2}
+MODELS = {"dinov2": dinov2, "owlv2": owlv2}
 ROOT = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "tests", "fixtures")
 
 
@@ -30,7 +31,7 @@ def main():
     ap.add_argument("--full", metavar="DIR", help="write the full-size DINOv2 case to DIR instead")
     args = ap.parse_args()
     if args.full:
-        dinov2.make_full(args.full, args.seed)
+        MODELS[(args.model or ["dinov2"])[0]].make_full(args.full, args.seed)
         return
     for name in args.model or sorted(MODELS):
         MODELS[name].make_all(os.path.join(args.out, name), args.seed)

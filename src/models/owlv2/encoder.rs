@@ -1,0 +1,123 @@
+//! The CLIP transformer encoder both towers share (`Owlv2Encoder` / `Owlv2EncoderLayer`).
+//!
+//! Pre-norm layers: `x + attn(ln1(x))`, then `x + mlp(ln2(x))`, multi-head
+//! attention with q/k/v/out biases and scale `head_dim^-0.5`, a two-layer MLP.
+
+use burn::tensor::Tensor;
+use burn::tensor::module::attention;
+use burn::tensor::ops::AttentionModuleOptions;
+
+use crate::checkpoint::Weights;
+use crate::error::Result;
+use crate::nn::{Activation, LayerNorm, Linear};
+
+/// Tensor names inside one layer, under `{prefix}.layers.{i}` (identical on the hub and in memory).
+pub const LAYER_KEYS: [&str; 8] = [
+    "self_attn.q_proj",
+    "self_attn.k_proj",
+    "self_attn.v_proj",
+    "self_attn.out_proj",
+    "layer_norm1",
+    "mlp.fc1",
+    "mlp.fc2",
+    "layer_norm2",
+];
+
+/// Widths of one encoder.
+#[derive(Debug, Clone, Copy)]
+pub struct EncoderDims {
+    /// Token width.
+    pub hidden: usize,
+    /// MLP hidden width.
+    pub intermediate: usize,
+    /// Attention heads.
+    pub heads: usize,
+    /// Layers.
+    pub layers: usize,
+    /// LayerNorm epsilon.
+    pub eps: f64,
+    /// MLP activation.
+    pub act: Activation,
+}
+
+/// One pre-norm encoder layer.
+#[derive(Debug)]
+struct Layer {
+    layer_norm1: LayerNorm,
+    /// q, k and v fused into one `[D, 3D]` matmul.
+    qkv: Linear,
+    out_proj: Linear,
+    layer_norm2: LayerNorm,
+    fc1: Linear,
+    fc2: Linear,
+}
+
+/// A stack of encoder layers.
+#[derive(Debug)]
+pub struct Encoder {
+    layers: Vec<Layer>,
+    dims: EncoderDims,
+}
+
+impl Encoder {
+    /// Loads `{prefix}.layers.{i}.*` for every layer.
+    pub fn load(w: &mut Weights, prefix: &str, dims: EncoderDims) -> Result<Self> {
+        let d = dims.hidden;
+        let layers = (0..dims.layers)
+            .map(|i| {
+                let p = format!("{prefix}.layers.{i}");
+                let [q, k, v, o, ln1, fc1, fc2, ln2] = LAYER_KEYS;
+                Ok(Layer {
+                    layer_norm1: LayerNorm::load(w, &format!("{p}.{ln1}"), d, dims.eps)?,
+                    qkv: Linear::load_fused(w, &[&format!("{p}.{q}"), &format!("{p}.{k}"), &format!("{p}.{v}")], d, d, true)?,
+                    out_proj: Linear::load(w, &format!("{p}.{o}"), d, d, true)?,
+                    layer_norm2: LayerNorm::load(w, &format!("{p}.{ln2}"), d, dims.eps)?,
+                    fc1: Linear::load(w, &format!("{p}.{fc1}"), d, dims.intermediate, true)?,
+                    fc2: Linear::load(w, &format!("{p}.{fc2}"), dims.intermediate, d, true)?,
+                })
+            })
+            .collect::<Result<Vec<_>>>()?;
+        Ok(Encoder { layers, dims })
+    }
+
+    /// Names and shapes of every tensor under `prefix` (for random checkpoints).
+    pub fn shapes(prefix: &str, dims: EncoderDims) -> Vec<(String, Vec<usize>)> {
+        let (d, m) = (dims.hidden, dims.intermediate);
+        let mut v = Vec::new();
+        for i in 0..dims.layers {
+            let p = format!("{prefix}.layers.{i}");
+            for key in LAYER_KEYS {
+                let (weight, bias) = match key {
+                    "layer_norm1" | "layer_norm2" => (vec![d], vec![d]),
+                    "mlp.fc1" => (vec![m, d], vec![m]),
+                    "mlp.fc2" => (vec![d, m], vec![d]),
+                    _ => (vec![d, d], vec![d]),
+                };
+                v.push((format!("{p}.{key}.weight"), weight));
+                v.push((format!("{p}.{key}.bias"), bias));
+            }
+        }
+        v
+    }
+
+    /// Runs all layers on `x` `[B, N, D]`; `bias` `[B, heads, N, N]` is added to the attention
+    /// scores (0 where a key is visible, the most negative f32 where it is masked, as
+    /// transformers' eager attention adds its mask).
+    pub fn forward(&self, x: Tensor<3>, bias: Option<Tensor<4>>) -> Tensor<3> {
+        self.layers.iter().fold(x, |x, layer| layer.forward(x, bias.clone(), self.dims))
+    }
+}
+
+impl Layer {
+    fn forward(&self, x: Tensor<3>, bias: Option<Tensor<4>>, dims: EncoderDims) -> Tensor<3> {
+        let [b, n, d] = x.dims();
+        let heads = dims.heads;
+        let hd = d / heads;
+        let qkv = self.qkv.forward(self.layer_norm1.forward(x.clone()));
+        let split = |i: usize| qkv.clone().narrow(2, i * d, d).reshape([b, n, heads, hd]).swap_dims(1, 2);
+        let a = attention(split(0), split(1), split(2), None, bias, AttentionModuleOptions::default());
+        let x = x + self.out_proj.forward(a.swap_dims(1, 2).reshape([b, n, d]));
+        let h = self.fc2.forward(dims.act.forward(self.fc1.forward(self.layer_norm2.forward(x.clone()))));
+        x + h
+    }
+}

@@ -1,0 +1,259 @@
+//! OWLv2 open-vocabulary detection (`Owlv2ForObjectDetection`), as transformers 5.27.1 computes it.
+//!
+//! - [`config`]: `config.json` (`Owlv2Config` and its text / vision sub-configs).
+//! - [`encoder`]: the CLIP encoder both towers share.
+//! - [`vision`]: the vision tower and the detector's image feature map.
+//! - [`text`]: the text tower, projection and normalisation.
+//! - [`heads`]: class, box and objectness heads, box bias.
+//! - [`tokenizer`]: the CLIP BPE tokenizer, from the checkpoint's tokenizer files.
+//! - [`processing`]: `Owlv2ImageProcessor` pre-processing and the detection post-processing.
+//!
+//! Text embeddings depend only on the prompt: [`Owlv2ForObjectDetection::encode_text`]
+//! once, then [`Owlv2ForObjectDetection::detect`] per frame.
+//!
+//! Weight names: the tables next to each component ([`vision::VISION_KEYS`],
+//! [`text::TEXT_KEYS`], [`encoder::LAYER_KEYS`], [`heads::HEAD_KEYS`]) and [`TOP_KEYS`]
+//! here. `save_pretrained` in 5.27.1 writes the in-memory names, which are also the hub's.
+
+pub mod config;
+pub mod encoder;
+pub mod heads;
+pub mod processing;
+pub mod text;
+pub mod tokenizer;
+pub mod vision;
+
+use std::path::Path;
+
+use burn::tensor::{Device, Tensor};
+
+pub use config::{Owlv2Config, Owlv2TextConfig, Owlv2VisionConfig};
+pub use text::{TextEmbeds, TextInput};
+pub use tokenizer::ClipTokenizer;
+
+use crate::checkpoint::{Checkpoint, HostTensor, TensorFile, Weights, to_device, to_host};
+use crate::error::{Error, Result};
+use crate::nn::LayerNorm;
+use heads::{ClassHead, MlpHead};
+use text::TextTower;
+use vision::VisionTower;
+
+/// Tensors outside the towers and heads: the detector's feature-map LayerNorm, and two tensors
+/// of `Owlv2Model` that detection never uses (loaded so that a checkpoint is consumed whole).
+pub const TOP_KEYS: [&str; 3] = ["layer_norm", "owlv2.visual_projection.weight", "owlv2.logit_scale"];
+
+/// Buffers some checkpoints carry (older transformers saved them); recomputed here, so dropped.
+const LEGACY_BUFFERS: &[&str] =
+    &["owlv2.text_model.embeddings.position_ids", "owlv2.vision_model.embeddings.position_ids", "box_bias"];
+
+/// Outputs of the detector (`Owlv2ObjectDetectionOutput`'s fields of the same names).
+#[derive(Debug, Clone)]
+pub struct Owlv2Output {
+    /// `[B, P, Q]` class logits; padded queries hold `f32::MIN`.
+    pub logits: Tensor<3>,
+    /// `[B, P, 4]` boxes `(cx, cy, w, h)` in `[0, 1]` of the (padded, square) input.
+    pub pred_boxes: Tensor<3>,
+    /// `[B, P]` objectness logits.
+    pub objectness_logits: Tensor<2>,
+}
+
+/// `Owlv2ForObjectDetection` in eval mode.
+#[derive(Debug)]
+pub struct Owlv2ForObjectDetection {
+    /// The config it was built from.
+    pub config: Owlv2Config,
+    text: TextTower,
+    vision: VisionTower,
+    layer_norm: LayerNorm,
+    class_head: ClassHead,
+    box_head: MlpHead,
+    objectness_head: MlpHead,
+    /// `[1, P, 4]`.
+    box_bias: Tensor<3>,
+    device: Device,
+}
+
+/// Reads a checkpoint's weights, dropping [`LEGACY_BUFFERS`].
+fn open_weights(ckpt: &Checkpoint, device: &Device) -> Result<Weights> {
+    let mut file = TensorFile::open(&ckpt.weights_path)?;
+    for key in LEGACY_BUFFERS {
+        if file.contains(key) {
+            file.take(key, &[])?;
+        }
+    }
+    Ok(Weights::new(file, device))
+}
+
+impl Owlv2ForObjectDetection {
+    /// Loads a checkpoint directory (`config.json` + `model.safetensors`).
+    pub fn from_checkpoint(dir: impl AsRef<Path>, device: &Device) -> Result<Self> {
+        let ckpt = Checkpoint::open(dir)?;
+        let config: Owlv2Config = ckpt.config()?;
+        config.validate(&ckpt.config_path)?;
+        let mut w = open_weights(&ckpt, device)?;
+        let model = Self::load(&mut w, config)?;
+        w.finish()?;
+        Ok(model)
+    }
+
+    /// Loads from weights with hub key names; the caller calls [`Weights::finish`].
+    pub fn load(w: &mut Weights, config: Owlv2Config) -> Result<Self> {
+        let dv = config.vision_config.hidden_size;
+        let dt = config.text_config.hidden_size;
+        let device = w.device().clone();
+        let text = TextTower::load(w, &config.text_config, config.projection_dim)?;
+        let vision = VisionTower::load(w, &config.vision_config)?;
+        let [ln, visual_projection, logit_scale] = TOP_KEYS;
+        let layer_norm = LayerNorm::load(w, ln, dv, config.vision_config.layer_norm_eps)?;
+        w.host(visual_projection, &[config.projection_dim, dv])?;
+        w.host(logit_scale, &[])?;
+        let class_head = ClassHead::load(w, dv, dt)?;
+        let box_head = MlpHead::load(w, "box_head", dv, 4)?;
+        let objectness_head = MlpHead::load(w, "objectness_head", dv, 1)?;
+        let g = config.vision_config.grid();
+        Ok(Owlv2ForObjectDetection {
+            box_bias: heads::box_bias_tensor(g, g, &device),
+            config,
+            text,
+            vision,
+            layer_norm,
+            class_head,
+            box_head,
+            objectness_head,
+            device,
+        })
+    }
+
+    /// A model with seeded random weights (shape tests and benchmarks; never for results).
+    pub fn random(config: Owlv2Config, seed: u64, device: &Device) -> Result<Self> {
+        let mut w = Weights::new(random_checkpoint(&config, seed), device);
+        let model = Self::load(&mut w, config)?;
+        w.finish()?;
+        Ok(model)
+    }
+
+    /// The device it runs on.
+    pub fn device(&self) -> &Device {
+        &self.device
+    }
+
+    /// Checks a `pixel_values` shape: `[B >= 1, C, S, S]` with S = `image_size`.
+    pub fn check_pixels(&self, dims: &[usize]) -> std::result::Result<(), String> {
+        let v = &self.config.vision_config;
+        match *dims {
+            [b, c, h, w] if b > 0 && c == v.num_channels && h == v.image_size && w == v.image_size => Ok(()),
+            _ => Err(format!("[B>=1, {}, {s}, {s}] (vision_config.image_size)", v.num_channels, s = v.image_size)),
+        }
+    }
+
+    /// Embeddings of tokenised queries (the text half of the forward pass).
+    pub fn encode_text(&self, text: &TextInput) -> Result<TextEmbeds> {
+        self.text.encode(text)
+    }
+
+    /// Image features `[B, P, Dv]` (the feature map, flattened) of `pixel_values` `[B, C, S, S]`.
+    pub fn image_features(&self, pixel_values: Tensor<4>) -> Result<Tensor<3>> {
+        let dims = pixel_values.dims();
+        self.check_pixels(&dims).map_err(|e| Error::Input(format!("owlv2: pixel_values {dims:?}, expected {e}")))?;
+        Ok(self.vision.feature_map(pixel_values, &self.layer_norm))
+    }
+
+    /// The heads on image features `[B, P, Dv]` with `B * Q` query rows (image `b` gets rows `b*Q..(b+1)*Q`).
+    pub fn heads(&self, feats: Tensor<3>, queries: &TextEmbeds) -> Result<Owlv2Output> {
+        let [b, p, _] = feats.dims();
+        let n = queries.rows();
+        if n == 0 || n % b != 0 {
+            return Err(Error::Input(format!("owlv2: {n} text queries for {b} images; expected a positive multiple of {b}")));
+        }
+        let q = n / b;
+        let d = queries.embeds.dims()[1];
+        let qe = queries.embeds.clone().reshape([b, q, d]);
+        let invalid = heads::invalid_mask(&queries.valid, b, q, &self.device);
+        let logits = self.class_head.forward(feats.clone(), qe, invalid);
+        let objectness_logits = self.objectness_head.forward(feats.clone()).reshape([b, p]);
+        let pred_boxes = heads::boxes(&self.box_head, feats, &self.box_bias);
+        Ok(Owlv2Output { logits, pred_boxes, objectness_logits })
+    }
+
+    /// Detection on new frames with text embeddings computed before.
+    pub fn detect(&self, pixel_values: Tensor<4>, queries: &TextEmbeds) -> Result<Owlv2Output> {
+        let feats = self.image_features(pixel_values)?;
+        self.heads(feats, queries)
+    }
+
+    /// The whole forward pass, as `Owlv2ForObjectDetection.forward(input_ids, pixel_values, attention_mask)`.
+    pub fn forward(&self, pixel_values: Tensor<4>, text: &TextInput) -> Result<Owlv2Output> {
+        let queries = self.encode_text(text)?;
+        self.detect(pixel_values, &queries)
+    }
+}
+
+/// A checkpoint of seeded random weights with the hub's names and shapes.
+pub fn random_checkpoint(cfg: &Owlv2Config, seed: u64) -> TensorFile {
+    let dv = cfg.vision_config.hidden_size;
+    let dt = cfg.text_config.hidden_size;
+    let mut shapes = TextTower::shapes(&cfg.text_config, cfg.projection_dim);
+    shapes.extend(VisionTower::shapes(&cfg.vision_config));
+    shapes.push(("layer_norm.weight".into(), vec![dv]));
+    shapes.push(("layer_norm.bias".into(), vec![dv]));
+    shapes.push(("owlv2.visual_projection.weight".into(), vec![cfg.projection_dim, dv]));
+    shapes.push(("owlv2.logit_scale".into(), vec![]));
+    for (head, layers) in heads::HEAD_KEYS {
+        for layer in *layers {
+            let out = match (*head, *layer) {
+                ("class_head", "dense0") => dt,
+                ("class_head", _) => 1,
+                ("box_head", "dense2") => 4,
+                ("objectness_head", "dense2") => 1,
+                _ => dv,
+            };
+            shapes.push((format!("{head}.{layer}.weight"), vec![out, dv]));
+            shapes.push((format!("{head}.{layer}.bias"), vec![out]));
+        }
+    }
+    crate::checkpoint::random_file(&shapes, seed, 0.02)
+}
+
+/// `lastmeter infer owlv2`: `pixel_values`, `input_ids`, `attention_mask` -> `logits`,
+/// `pred_boxes`, `objectness_logits` (INTERFACES.md).
+pub fn infer(checkpoint: &Path, mut inputs: TensorFile, device: &Device) -> Result<Vec<(String, HostTensor)>> {
+    use crate::infer::{take_f32, take_i64};
+    let ckpt = Checkpoint::open(checkpoint)?;
+    let config: Owlv2Config = ckpt.config()?;
+    config.validate(&ckpt.config_path)?;
+    let v = &config.vision_config;
+    let (c, s) = (v.num_channels, v.image_size);
+    let px = take_f32(&mut inputs, "pixel_values", |d| match *d {
+        [b, ch, h, w] if b > 0 && ch == c && h == s && w == s => Ok(()),
+        _ => Err(format!("[B>=1, {c}, {s}, {s}] (vision_config.image_size {s})")),
+    })?;
+    let b = px.shape[0];
+    let max_len = config.text_config.max_position_embeddings;
+    let (id_shape, input_ids) = take_i64(&mut inputs, "input_ids", |d| match *d {
+        [n, l] if n > 0 && n % b == 0 && l > 0 && l <= max_len => Ok(()),
+        _ => Err(format!("[B*Q, L] with B = {b} (pixel_values), Q >= 1 and 1 <= L <= {max_len}")),
+    })?;
+    let (n, l) = (id_shape[0], id_shape[1]);
+    // transformers treats a missing mask as all ones.
+    let attention_mask = if inputs.contains("attention_mask") {
+        take_i64(&mut inputs, "attention_mask", |d| if d == [n, l] { Ok(()) } else { Err(format!("[{n}, {l}] (as input_ids)")) })?.1
+    } else {
+        vec![1; n * l]
+    };
+    let path = inputs.path().to_path_buf();
+    crate::infer::finish_inputs(inputs, &["pixel_values", "input_ids", "attention_mask"])?;
+    let text = TextInput { input_ids, attention_mask, rows: n, len: l };
+    text::check_input(&config.text_config, &text)
+        .map_err(|message| Error::Value { path, key: "input_ids".into(), message: format!("expected {message}") })?;
+    let mut w = open_weights(&ckpt, device)?;
+    let model = Owlv2ForObjectDetection::load(&mut w, config)?;
+    w.finish()?;
+    let shape: [usize; 4] = px.shape.clone().try_into().expect("checked 4-D");
+    let x = to_device(px.to_f32().expect("checked F32"), shape, device);
+    let out = model.forward(x, &text)?;
+    Ok(vec![
+        ("logits".into(), to_host(out.logits)?),
+        ("pred_boxes".into(), to_host(out.pred_boxes)?),
+        ("objectness_logits".into(), to_host(out.objectness_logits)?),
+    ])
+}
