@@ -105,12 +105,7 @@ fn text_embeddings_reused_across_frames() {
         let mut extra = TensorFile::open(case.join("expected_extra.safetensors")).unwrap();
         let exp_text = extra.take("text_embeds", &[]).unwrap().to_f32().unwrap();
         let got_text = queries.embeds.clone().into_data().try_into_vec::<f32>().unwrap();
-        // Rows whose attention mask is all zero attend to nothing: transformers' value there
-        // depends on its attention kernel, and the class head discards such (padded) queries.
-        let live: Vec<usize> = (0..text.rows).filter(|&r| text.attention_mask[r * text.len] != 0).collect();
-        let d = got_text.len() / text.rows;
-        let pick = |v: &[f32]| live.iter().flat_map(|&r| v[r * d..(r + 1) * d].to_vec()).collect::<Vec<f32>>();
-        let err = common::rel_err(&pick(&got_text), &pick(&exp_text));
+        let err = common::rel_err(&got_text, &exp_text);
         assert!(err <= 1e-3, "{}: text_embeds rel err {err:e}", case.display());
 
         let shape: [usize; 4] = px.shape.clone().try_into().unwrap();

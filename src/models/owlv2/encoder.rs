@@ -3,7 +3,7 @@
 //! Pre-norm layers: `x + attn(ln1(x))`, then `x + mlp(ln2(x))`, multi-head
 //! attention with q/k/v/out biases and scale `head_dim^-0.5`, a two-layer MLP.
 
-use burn::tensor::Tensor;
+use burn::tensor::{Bool, Tensor};
 use burn::tensor::module::attention;
 use burn::tensor::ops::AttentionModuleOptions;
 
@@ -100,22 +100,22 @@ impl Encoder {
         v
     }
 
-    /// Runs all layers on `x` `[B, N, D]`; `bias` `[B, heads, N, N]` is added to the attention
-    /// scores (0 where a key is visible, the most negative f32 where it is masked, as
-    /// transformers' eager attention adds its mask).
-    pub fn forward(&self, x: Tensor<3>, bias: Option<Tensor<4>>) -> Tensor<3> {
-        self.layers.iter().fold(x, |x, layer| layer.forward(x, bias.clone(), self.dims))
+    /// Runs all layers on `x` `[B, N, D]`; `mask` `[B, heads, N, N]` is true where a query may
+    /// not see a key. As in transformers' default (sdpa) attention, a query that sees no key
+    /// gets a zero attention output.
+    pub fn forward(&self, x: Tensor<3>, mask: Option<Tensor<4, Bool>>) -> Tensor<3> {
+        self.layers.iter().fold(x, |x, layer| layer.forward(x, mask.clone(), self.dims))
     }
 }
 
 impl Layer {
-    fn forward(&self, x: Tensor<3>, bias: Option<Tensor<4>>, dims: EncoderDims) -> Tensor<3> {
+    fn forward(&self, x: Tensor<3>, mask: Option<Tensor<4, Bool>>, dims: EncoderDims) -> Tensor<3> {
         let [b, n, d] = x.dims();
         let heads = dims.heads;
         let hd = d / heads;
         let qkv = self.qkv.forward(self.layer_norm1.forward(x.clone()));
         let split = |i: usize| qkv.clone().narrow(2, i * d, d).reshape([b, n, heads, hd]).swap_dims(1, 2);
-        let a = attention(split(0), split(1), split(2), None, bias, AttentionModuleOptions::default());
+        let a = attention(split(0), split(1), split(2), mask, None, AttentionModuleOptions::default());
         let x = x + self.out_proj.forward(a.swap_dims(1, 2).reshape([b, n, d]));
         let h = self.fc2.forward(dims.act.forward(self.fc1.forward(self.layer_norm2.forward(x.clone()))));
         x + h

@@ -7,7 +7,7 @@
 //! vocabulary's last id), `text_projection`, and the L2 normalisation
 //! `Owlv2Model` applies before the detector sees the embeddings.
 
-use burn::tensor::{Device, Int, Tensor, TensorData};
+use burn::tensor::{Bool, Device, Int, Tensor, TensorData};
 
 use super::config::Owlv2TextConfig;
 use super::encoder::{Encoder, EncoderDims};
@@ -155,17 +155,16 @@ impl TextTower {
             emb.extend_from_slice(&self.token_embedding[id * d..(id + 1) * d]);
         }
         let x = to_device(emb, [n, l, d], &self.device) + self.position_embedding.clone().narrow(0, 0, l).unsqueeze::<3>();
-        // Causal mask combined with the padding mask, added to the scores as transformers'
-        // eager attention does: 0 where key j is visible from query i, the most negative f32 elsewhere.
-        let mut bias = Vec::with_capacity(n * l * l);
+        // Causal mask combined with the padding mask: true where key j is hidden from query i.
+        let mut hidden = Vec::with_capacity(n * l * l);
         for r in 0..n {
             let mask = &text.attention_mask[r * l..(r + 1) * l];
             for i in 0..l {
-                bias.extend((0..l).map(|j| if j <= i && mask[j] != 0 { 0.0 } else { f32::MIN }));
+                hidden.extend((0..l).map(|j| !(j <= i && mask[j] != 0)));
             }
         }
-        let bias = to_device(bias, [n, 1, l, l], &self.device).expand([n, heads, l, l]);
-        let h = self.encoder.forward(x, Some(bias));
+        let hidden = Tensor::<4, Bool>::from_data(TensorData::new(hidden, [n, 1, l, l]), &self.device).expand([n, heads, l, l]);
+        let h = self.encoder.forward(x, Some(hidden));
         // Pool first (the LayerNorm acts per token, so normalising only the pooled rows is the same).
         let pooled_rows: Vec<i64> = (0..n)
             .map(|r| {
