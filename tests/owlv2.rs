@@ -134,6 +134,37 @@ fn text_embeddings_reused_across_frames() {
     }
 }
 
+/// `lastmeter infer owlv2` through the binary: outputs as INTERFACES.md names them; a bad input
+/// is one line on stderr and a non-zero exit.
+#[test]
+fn cli_infer_owlv2() {
+    let case = common::fixture_root("owlv2").join("one_image_bf16");
+    let dir = common::tempdir();
+    let out = dir.path().join("out.safetensors");
+    let run = |inputs: &Path| {
+        std::process::Command::new(env!("CARGO_BIN_EXE_lastmeter"))
+            .args(["infer", "owlv2", "--checkpoint"])
+            .arg(case.join("checkpoint"))
+            .arg("--inputs")
+            .arg(inputs)
+            .arg("--output")
+            .arg(&out)
+            .output()
+            .unwrap()
+    };
+    let o = run(&case.join("inputs.safetensors"));
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    for (key, err) in compare(&out, &case.join("expected.safetensors")) {
+        assert!(err <= 1e-3, "{key}: {err:e}");
+    }
+    std::fs::remove_file(&out).unwrap();
+    // The checkpoint given as inputs: wrong tensors.
+    let o = run(&case.join("checkpoint").join("model.safetensors"));
+    let stderr = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success() && !out.exists());
+    assert!(stderr.contains("pixel_values") && stderr.trim().lines().count() == 1, "{stderr}");
+}
+
 /// Bad inputs are errors naming the tensor, never panics.
 #[test]
 fn bad_inputs_are_errors() {
