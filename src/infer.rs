@@ -12,6 +12,8 @@ use crate::error::{Error, Result};
 pub enum ModelKind {
     /// DINOv2 with registers.
     Dinov2,
+    /// The score decoder.
+    Decoder,
 }
 
 /// Runs `model` from `checkpoint` on the tensors of `inputs` and writes its
@@ -20,6 +22,7 @@ pub fn run(model: ModelKind, checkpoint: &Path, inputs: &Path, output: &Path, de
     let inputs = TensorFile::open(inputs)?;
     let outputs = match model {
         ModelKind::Dinov2 => crate::models::dinov2::infer(checkpoint, inputs, device)?,
+        ModelKind::Decoder => crate::models::decoder::infer(checkpoint, inputs, device)?,
     };
     write_safetensors(output, &outputs)
 }

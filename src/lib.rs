@@ -10,5 +10,6 @@ pub mod error;
 pub mod infer;
 pub mod models;
 pub mod nn;
+pub mod pipeline;
 
 pub use error::{Error, Result};

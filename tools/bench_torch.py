@@ -1,7 +1,7 @@
 #!/usr/bin/env python3
 """PyTorch baselines for the criterion benches, same machine, same model sizes.
 
-    python tools/bench_torch.py dinov2 [--threads N] [--runs 10]
+    python tools/bench_torch.py dinov2|decoder [--threads N] [--runs 10]
 
 Prints the median and min wall time of a no_grad forward (after warm-up),
 f32 on CPU, torch.set_num_threads = cores unless --threads says otherwise.
@@ -27,7 +27,20 @@ def dinov2_case():
     return "dinov2 vitl14_reg4_476_forward", lambda: model(pixel_values=x)
 
 
-CASES = {"dinov2": dinov2_case}
+def decoder_case():
+    import sys
+
+    sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+    from fixtures.decoder import ScoreDecoder
+
+    model = ScoreDecoder(embed_dim=1024, pool_size=8, box_hidden=512, hidden=1024).eval()
+    cur_b = torch.tensor([[612.0, 233.0, 801.0, 455.0]])
+    goal_b = torch.tensor([[580.0, 201.0, 790.0, 470.0]])
+    cur_e, goal_e = torch.randn(1, 1024, 16, 16), torch.randn(1, 1024, 16, 16)
+    return "decoder released_b1_forward", lambda: model(cur_b, cur_e, goal_b, goal_e)
+
+
+CASES = {"decoder": decoder_case, "dinov2": dinov2_case}
 
 
 def main():

@@ -1,3 +1,4 @@
 //! The models, one file (or folder) each.
 
+pub mod decoder;
 pub mod dinov2;
