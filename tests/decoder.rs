@@ -164,7 +164,7 @@ fn adaptive_pool_on_devices() {
             let n = 2 * 3 * hw.0 * hw.1;
             let data: Vec<f32> = (0..n).map(|i| ((i * 7919) % 1000) as f32 / 100.0 - 5.0).collect();
             let x = Tensor::<4>::from_data(TensorData::new(data.clone(), [2, 3, hw.0, hw.1]), &device);
-            let got = adaptive_avg_pool2d(x, ohw).into_data().into_vec::<f32>().unwrap();
+            let got = adaptive_avg_pool2d(x, ohw).into_data().try_into_vec::<f32>().unwrap();
             let plane = hw.0 * hw.1;
             let exp: Vec<f32> = data.chunks(plane).flat_map(|p| pool_naive(p, hw, ohw)).collect();
             let err = common::rel_err(&got, &exp);
@@ -183,7 +183,7 @@ fn released_shapes() {
     let out = model.forward(boxes(), e(), boxes(), e()).unwrap();
     assert_eq!(out.logits.dims(), [1, 3, 3]);
     assert_eq!(out.score_matrix.dims(), [1, 64, 64]);
-    assert!(out.logits.into_data().into_vec::<f32>().unwrap().iter().all(|v| v.is_finite()));
+    assert!(out.logits.into_data().try_into_vec::<f32>().unwrap().iter().all(|v| v.is_finite()));
     // Mismatched inputs are an error, not a panic.
     let err = model.forward(boxes(), e(), boxes(), Tensor::zeros([1, 1024, 16, 8], &device)).unwrap_err();
     assert!(err.to_string().contains("goal_embeddings"), "{err}");

@@ -44,7 +44,7 @@ fn parity_on(name: &str, device: &Device, tol: f32) {
         let shape: [usize; 3] = f.shape.clone().try_into().unwrap();
         let features = Tensor::<3>::from_data(TensorData::new(f.to_f32().unwrap(), shape), device);
         let out = object_embedding(features, &mask).unwrap();
-        let got = out.embedding.clone().into_data().into_vec::<f32>().unwrap();
+        let got = out.embedding.clone().into_data().try_into_vec::<f32>().unwrap();
         let e = exp.take("embedding", &[]).unwrap();
         assert_eq!(out.embedding.dims().to_vec(), e.shape, "{label}");
         let err = common::rel_err(&got, &e.to_f32().unwrap());
@@ -96,7 +96,7 @@ fn panorama_layout_is_views_side_by_side() {
         .collect();
     let p = panorama_features(Tensor::<4>::from_data(TensorData::new(data, [n, d, h, w]), &device));
     assert_eq!(p.dims(), [d, h, n * w]);
-    let got = p.into_data().into_vec::<f32>().unwrap();
+    let got = p.into_data().try_into_vec::<f32>().unwrap();
     for c in 0..d {
         for y in 0..h {
             for px in 0..n * w {
@@ -145,12 +145,12 @@ fn empty_mask_gives_zeros_and_no_box() {
     let f = Tensor::<3>::ones([8, 34, 136], &device);
     let out = object_embedding(f.clone(), &Mask::empty(640, 1920)).unwrap();
     assert_eq!(out.embedding.dims(), [8, 16, 16]);
-    assert!(out.embedding.into_data().into_vec::<f32>().unwrap().iter().all(|&v| v == 0.0));
+    assert!(out.embedding.into_data().try_into_vec::<f32>().unwrap().iter().all(|&v| v == 0.0));
     assert_eq!((out.panorama_box, out.feature_box), (None, None));
     // A full mask over constant features pools to the constant.
     let full = Mask::from_fn(640, 1920, |_, _| true);
     let out = object_embedding(f, &full).unwrap();
-    assert!(out.embedding.into_data().into_vec::<f32>().unwrap().iter().all(|&v| (v - 1.0).abs() < 1e-6));
+    assert!(out.embedding.into_data().try_into_vec::<f32>().unwrap().iter().all(|&v| (v - 1.0).abs() < 1e-6));
     let err = object_embedding(Tensor::<3>::ones([8, 34, 136], &device), &Mask::empty(0, 5)).unwrap_err();
     assert!(err.to_string().contains("non-empty"), "{err}");
 }
