@@ -291,7 +291,7 @@ pub fn to_device_int<const D: usize>(data: Vec<i64>, shape: [usize; D], device: 
 pub fn to_host<const D: usize>(t: Tensor<D>) -> Result<HostTensor> {
     let shape = t.dims().to_vec();
     let data = t.try_into_data().map_err(|e| Error::Backend(format!("{e:?}")))?;
-    let data = data.into_vec::<f32>().map_err(|e| Error::Backend(format!("{e:?}")))?;
+    let data = data.try_into_vec::<f32>().map_err(|e| Error::Backend(format!("{e:?}")))?;
     Ok(HostTensor::f32(shape, data))
 }
 

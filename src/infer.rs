@@ -15,13 +15,24 @@ pub enum ModelKind {
 }
 
 /// Runs `model` from `checkpoint` on the tensors of `inputs` and writes its
-/// outputs to `output` (only once everything succeeded).
-pub fn run(model: ModelKind, checkpoint: &Path, inputs: &Path, output: &Path, device: &Device) -> Result<()> {
+/// outputs to `output` (only once everything succeeded); returns them too.
+pub fn run(model: ModelKind, checkpoint: &Path, inputs: &Path, output: &Path, device: &Device) -> Result<Vec<(String, HostTensor)>> {
     let inputs = TensorFile::open(inputs)?;
     let outputs = match model {
         ModelKind::Dinov2 => crate::models::dinov2::infer(checkpoint, inputs, device)?,
     };
-    write_safetensors(output, &outputs)
+    write_safetensors(output, &outputs)?;
+    Ok(outputs)
+}
+
+/// `mean, std, min, max` of a tensor, for printing.
+pub fn summary(t: &HostTensor) -> String {
+    let v = t.to_f32().unwrap_or_default();
+    let n = v.len().max(1) as f64;
+    let mean = v.iter().map(|&x| x as f64).sum::<f64>() / n;
+    let var = v.iter().map(|&x| (x as f64 - mean).powi(2)).sum::<f64>() / n;
+    let (lo, hi) = v.iter().fold((f32::INFINITY, f32::NEG_INFINITY), |(a, b), &x| (a.min(x), b.max(x)));
+    format!("mean {mean:.5} std {:.5} min {lo:.5} max {hi:.5}", var.sqrt())
 }
 
 /// Takes the input `key`, which must be F32 and whose shape `check` accepts

@@ -38,7 +38,13 @@ fn run(cli: Cli) -> lastmeter::Result<()> {
     match cli.command {
         Command::Infer { model, checkpoint, inputs, output, device } => {
             let device = lastmeter::device::parse(&device)?;
-            lastmeter::infer::run(model, &checkpoint, &inputs, &output, &device)
+            let outputs = lastmeter::infer::run(model, &checkpoint, &inputs, &output, &device)?;
+            // A short account of what was computed; the tensors themselves are in OUT.
+            println!("wrote {}", output.display());
+            for (name, t) in &outputs {
+                println!("  {name} {:?}: {}", t.shape, lastmeter::infer::summary(t));
+            }
+            Ok(())
         }
     }
 }

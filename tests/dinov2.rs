@@ -48,7 +48,7 @@ fn vit_large_shapes() {
     assert_eq!(out.pooler_output.dims(), [1, 1024]);
     let feats = model.patch_features(x).unwrap();
     assert_eq!(feats.dims(), [1, 1024, 34, 34]);
-    let v = feats.into_data().into_vec::<f32>().unwrap();
+    let v = feats.into_data().try_into_vec::<f32>().unwrap();
     assert!(v.iter().all(|x| x.is_finite()));
 }
 

@@ -314,7 +314,15 @@ impl Dinov2Model {
             w.host("embeddings.mask_token", &[1, d])?;
         }
         let r = config.num_register_tokens;
-        let register_tokens = if r > 0 { Some(w.tensor("embeddings.register_tokens", [1, r, d])?) } else { None };
+        let register_tokens = if r > 0 {
+            Some(w.tensor("embeddings.register_tokens", [1, r, d])?)
+        } else {
+            // transformers keeps an empty `[1, 0, D]` parameter when there are no registers.
+            if w.file().contains("embeddings.register_tokens") {
+                w.host("embeddings.register_tokens", &[1, 0, d])?;
+            }
+            None
+        };
         let pos_host = w.host("embeddings.position_embeddings", &[1, 1 + gh * gw, d])?;
         let blocks = (0..config.num_hidden_layers)
             .map(|i| Block::load(w, &format!("encoder.layer.{i}"), &config))
