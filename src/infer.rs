@@ -12,6 +12,8 @@ use crate::error::{Error, Result};
 pub enum ModelKind {
     /// DINOv2 with registers.
     Dinov2,
+    /// SAM2.1 (Hiera), box prompts, single-mask output.
+    Sam2,
 }
 
 /// Runs `model` from `checkpoint` on the tensors of `inputs` and writes its
@@ -20,6 +22,7 @@ pub fn run(model: ModelKind, checkpoint: &Path, inputs: &Path, output: &Path, de
     let inputs = TensorFile::open(inputs)?;
     let outputs = match model {
         ModelKind::Dinov2 => crate::models::dinov2::infer(checkpoint, inputs, device)?,
+        ModelKind::Sam2 => crate::models::sam2::infer(checkpoint, inputs, device)?,
     };
     write_safetensors(output, &outputs)
 }

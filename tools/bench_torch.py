@@ -27,7 +27,36 @@ def dinov2_case():
     return "dinov2 vitl14_reg4_476_forward", lambda: model(pixel_values=x)
 
 
-CASES = {"dinov2": dinov2_case}
+def _sam2_large():
+    import sys
+
+    sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+    from fixtures.sam2 import hiera_large_config
+    from transformers import Sam2Model
+
+    cfg = hiera_large_config()
+    cfg._attn_implementation = "sdpa"
+    return Sam2Model(cfg).eval()
+
+
+def sam2_image_case():
+    model = _sam2_large()
+    x = torch.randn(1, 3, 1024, 1024)
+    return "sam2 hiera_large_1024_image_embeddings", lambda: model.get_image_embeddings(x)
+
+
+def sam2_decoder_case():
+    model = _sam2_large()
+    with torch.no_grad():
+        emb = model.get_image_embeddings(torch.randn(1, 3, 1024, 1024))
+    boxes = torch.tensor([[[212.0, 310.5, 640.0, 902.0]]])
+    return (
+        "sam2 hiera_large_prompt_and_mask_decoder_1_box",
+        lambda: model(image_embeddings=emb, input_boxes=boxes, multimask_output=False),
+    )
+
+
+CASES = {"dinov2": dinov2_case, "sam2_image": sam2_image_case, "sam2_decoder": sam2_decoder_case}
 
 
 def main():

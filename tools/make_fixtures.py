@@ -16,9 +16,9 @@ import sys
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
-from fixtures import dinov2  # noqa: E402
+from fixtures import dinov2, sam2  # noqa: E402
 
-MODELS = {"dinov2": dinov2}
+MODELS = {"dinov2": dinov2, "sam2": sam2}
 ROOT = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "tests", "fixtures")
 
 

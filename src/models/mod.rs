@@ -1,3 +1,4 @@
 //! The models, one file (or folder) each.
 
 pub mod dinov2;
+pub mod sam2;

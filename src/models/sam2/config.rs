@@ -1,0 +1,461 @@
+//! `Sam2Config` and its sub-configs, field names and defaults as transformers 5.27.1 writes them.
+
+use std::path::Path;
+
+use serde::Deserialize;
+
+use crate::error::{Error, Result};
+use crate::nn::Activation;
+
+/// An int or an `[a, b]` pair (transformers accepts both for sizes, strides, kernels).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
+#[serde(untagged)]
+pub enum IntOrPair {
+    /// The same value for both axes.
+    Int(usize),
+    /// `[height, width]`.
+    Pair([usize; 2]),
+}
+
+impl IntOrPair {
+    /// `(height, width)`.
+    pub fn hw(self) -> (usize, usize) {
+        match self {
+            IntOrPair::Int(v) => (v, v),
+            IntOrPair::Pair([h, w]) => (h, w),
+        }
+    }
+}
+
+fn pair(v: usize) -> IntOrPair {
+    IntOrPair::Pair([v, v])
+}
+
+fn d_96() -> usize { 96 }
+fn d_1() -> usize { 1 }
+fn d_3() -> usize { 3 }
+fn d_image_1024() -> IntOrPair { pair(1024) }
+fn d_kernel() -> IntOrPair { pair(7) }
+fn d_stride() -> IntOrPair { pair(4) }
+fn d_padding() -> IntOrPair { pair(3) }
+fn d_query_stride() -> IntOrPair { pair(2) }
+fn d_bg() -> [usize; 2] { [7, 7] }
+fn d_blocks() -> Vec<usize> { vec![1, 2, 7, 2] }
+fn d_dims() -> Vec<usize> { vec![96, 192, 384, 768] }
+fn d_heads() -> Vec<usize> { vec![1, 2, 4, 8] }
+fn d_windows() -> Vec<usize> { vec![8, 4, 14, 7] }
+fn d_global() -> Vec<usize> { vec![5, 7, 9] }
+fn d_mlp_ratio() -> f64 { 4.0 }
+fn d_gelu() -> String { "gelu".into() }
+fn d_eps6() -> f64 { 1e-6 }
+
+/// `Sam2HieraDetConfig`: the Hiera trunk.
+#[derive(Debug, Clone, Deserialize)]
+pub struct HieraConfig {
+    /// Patch-embedding width (= `embed_dim_per_stage[0]`).
+    #[serde(default = "d_96")]
+    pub hidden_size: usize,
+    /// Input channels.
+    #[serde(default = "d_3")]
+    pub num_channels: usize,
+    /// Training resolution (informational; the trunk runs at any size its windows allow).
+    #[serde(default = "d_image_1024")]
+    pub image_size: IntOrPair,
+    /// Patch-embedding convolution kernel.
+    #[serde(default = "d_kernel")]
+    pub patch_kernel_size: IntOrPair,
+    /// Patch-embedding convolution stride.
+    #[serde(default = "d_stride")]
+    pub patch_stride: IntOrPair,
+    /// Patch-embedding convolution padding.
+    #[serde(default = "d_padding")]
+    pub patch_padding: IntOrPair,
+    /// Max-pool kernel and stride of the query pooling between stages.
+    #[serde(default = "d_query_stride")]
+    pub query_stride: IntOrPair,
+    /// Grid of the background position embedding, resized (bicubic) to the feature map.
+    #[serde(default = "d_bg")]
+    pub window_positional_embedding_background_size: [usize; 2],
+    /// Stages `1..=num_query_pool_stages` pool their queries in their first block.
+    #[serde(default = "d_3")]
+    pub num_query_pool_stages: usize,
+    /// Blocks in each stage.
+    #[serde(default = "d_blocks")]
+    pub blocks_per_stage: Vec<usize>,
+    /// Width of each stage.
+    #[serde(default = "d_dims")]
+    pub embed_dim_per_stage: Vec<usize>,
+    /// Attention heads of each stage.
+    #[serde(default = "d_heads")]
+    pub num_attention_heads_per_stage: Vec<usize>,
+    /// Attention window of each stage (the first block of a stage uses the previous stage's).
+    #[serde(default = "d_windows")]
+    pub window_size_per_stage: Vec<usize>,
+    /// Indices (over all blocks) of the blocks with global attention.
+    #[serde(default = "d_global")]
+    pub global_attention_blocks: Vec<usize>,
+    /// MLP hidden width = `int(dim * mlp_ratio)`.
+    #[serde(default = "d_mlp_ratio")]
+    pub mlp_ratio: f64,
+    /// MLP activation.
+    #[serde(default = "d_gelu")]
+    pub hidden_act: String,
+    /// LayerNorm epsilon.
+    #[serde(default = "d_eps6")]
+    pub layer_norm_eps: f64,
+}
+
+fn d_channels() -> Vec<usize> { vec![768, 384, 192, 96] }
+fn d_feature_sizes() -> Vec<[usize; 2]> { vec![[256, 256], [128, 128], [64, 64]] }
+fn d_256() -> usize { 256 }
+fn d_0() -> usize { 0 }
+fn d_top_down() -> Vec<usize> { vec![2, 3] }
+
+/// `Sam2VisionConfig`: trunk + FPN neck.
+#[derive(Debug, Clone, Deserialize)]
+pub struct VisionConfig {
+    /// The Hiera trunk.
+    #[serde(default = "default_hiera")]
+    pub backbone_config: HieraConfig,
+    /// Channels of the trunk's stages, lowest resolution first (one neck conv each).
+    #[serde(default = "d_channels")]
+    pub backbone_channel_list: Vec<usize>,
+    /// Sizes of the FPN levels the model uses, highest resolution first.
+    #[serde(default = "d_feature_sizes")]
+    pub backbone_feature_sizes: Vec<[usize; 2]>,
+    /// FPN width.
+    #[serde(default = "d_256")]
+    pub fpn_hidden_size: usize,
+    /// Neck convolution kernel.
+    #[serde(default = "d_1")]
+    pub fpn_kernel_size: usize,
+    /// Neck convolution stride.
+    #[serde(default = "d_1")]
+    pub fpn_stride: usize,
+    /// Neck convolution padding.
+    #[serde(default = "d_0")]
+    pub fpn_padding: usize,
+    /// Levels that add the 2x-upsampled level below them.
+    #[serde(default = "d_top_down")]
+    pub fpn_top_down_levels: Vec<usize>,
+    /// How many FPN levels (from the highest resolution) the model uses.
+    #[serde(default = "d_3")]
+    pub num_feature_levels: usize,
+}
+
+fn default_hiera() -> HieraConfig {
+    serde_json::from_str("{}").expect("all fields have defaults")
+}
+
+fn d_image_size() -> IntOrPair { IntOrPair::Int(1024) }
+fn d_patch() -> IntOrPair { IntOrPair::Int(16) }
+fn d_16() -> usize { 16 }
+fn d_4() -> usize { 4 }
+fn d_scale() -> f64 { 1.0 }
+
+/// `Sam2PromptEncoderConfig`.
+#[derive(Debug, Clone, Deserialize)]
+pub struct PromptEncoderConfig {
+    /// Embedding width.
+    #[serde(default = "d_256")]
+    pub hidden_size: usize,
+    /// Model input size: prompt coordinates are normalised by it.
+    #[serde(default = "d_image_size")]
+    pub image_size: IntOrPair,
+    /// `image_size / patch_size` is the image-embedding grid.
+    #[serde(default = "d_patch")]
+    pub patch_size: IntOrPair,
+    /// Channels of the (unused here) mask-prompt embedding.
+    #[serde(default = "d_16")]
+    pub mask_input_channels: usize,
+    /// Rows of `point_embed` (box corners use rows 2 and 3).
+    #[serde(default = "d_4")]
+    pub num_point_embeddings: usize,
+    /// Activation of the mask-prompt embedding.
+    #[serde(default = "d_gelu")]
+    pub hidden_act: String,
+    /// LayerNorm epsilon of the mask-prompt embedding.
+    #[serde(default = "d_eps6")]
+    pub layer_norm_eps: f64,
+    /// Std of the random-Fourier matrix at initialisation (no effect on a loaded model).
+    #[serde(default = "d_scale")]
+    pub scale: f64,
+}
+
+fn d_2048() -> usize { 2048 }
+fn d_2() -> usize { 2 }
+fn d_8() -> usize { 8 }
+fn d_true() -> bool { true }
+fn d_delta() -> f64 { 0.05 }
+fn d_thresh() -> f64 { 0.98 }
+
+/// `Sam2MaskDecoderConfig`.
+#[derive(Debug, Clone, Deserialize)]
+pub struct MaskDecoderConfig {
+    /// Token width (= the FPN width).
+    #[serde(default = "d_256")]
+    pub hidden_size: usize,
+    /// Activation name (the decoder hard-codes GELU and ReLU; kept for the record).
+    #[serde(default = "d_gelu")]
+    pub hidden_act: String,
+    /// Hidden width of the two-way blocks' MLPs.
+    #[serde(default = "d_2048")]
+    pub mlp_dim: usize,
+    /// Two-way blocks; also, as in transformers, the number of layers of their MLPs.
+    #[serde(default = "d_2")]
+    pub num_hidden_layers: usize,
+    /// Attention heads.
+    #[serde(default = "d_8")]
+    pub num_attention_heads: usize,
+    /// Cross-attention inner width = `hidden_size / attention_downsample_rate`.
+    #[serde(default = "d_2")]
+    pub attention_downsample_rate: usize,
+    /// Mask tokens beyond the single-mask one.
+    #[serde(default = "d_3")]
+    pub num_multimask_outputs: usize,
+    /// Layers of the IoU head.
+    #[serde(default = "d_3")]
+    pub iou_head_depth: usize,
+    /// Hidden width of the IoU head.
+    #[serde(default = "d_256")]
+    pub iou_head_hidden_dim: usize,
+    /// Single-mask output falls back to the best multimask output when unstable.
+    #[serde(default = "d_true")]
+    pub dynamic_multimask_via_stability: bool,
+    /// Logit offset of the stability score.
+    #[serde(default = "d_delta")]
+    pub dynamic_multimask_stability_delta: f64,
+    /// Stability below which the fallback happens.
+    #[serde(default = "d_thresh")]
+    pub dynamic_multimask_stability_thresh: f64,
+}
+
+fn d_model_type() -> String { "sam2".into() }
+
+/// `Sam2Config`: the `config.json` of a `Sam2Model` checkpoint.
+#[derive(Debug, Clone, Deserialize)]
+pub struct Sam2Config {
+    /// Must be `sam2`.
+    #[serde(default = "d_model_type")]
+    pub model_type: String,
+    /// Trunk and neck.
+    #[serde(default = "default_vision")]
+    pub vision_config: VisionConfig,
+    /// Prompt encoder.
+    #[serde(default = "default_prompt")]
+    pub prompt_encoder_config: PromptEncoderConfig,
+    /// Mask decoder.
+    #[serde(default = "default_decoder")]
+    pub mask_decoder_config: MaskDecoderConfig,
+}
+
+fn default_vision() -> VisionConfig {
+    serde_json::from_str("{}").expect("all fields have defaults")
+}
+fn default_prompt() -> PromptEncoderConfig {
+    serde_json::from_str("{}").expect("all fields have defaults")
+}
+fn default_decoder() -> MaskDecoderConfig {
+    serde_json::from_str("{}").expect("all fields have defaults")
+}
+
+impl HieraConfig {
+    /// Total number of blocks.
+    pub fn num_blocks(&self) -> usize {
+        self.blocks_per_stage.iter().sum()
+    }
+
+    /// Per block: (stage, index within the stage).
+    pub fn block_positions(&self) -> Vec<(usize, usize)> {
+        self.blocks_per_stage.iter().enumerate().flat_map(|(s, &n)| (0..n).map(move |b| (s, b))).collect()
+    }
+
+    /// `(dim, dim_out, heads, window_size, query_stride)` of a block, as `Sam2MultiScaleBlock` sets them.
+    pub fn block_layout(&self, stage: usize, block: usize, total: usize) -> (usize, usize, usize, usize, Option<(usize, usize)>) {
+        let first = stage > 0 && block == 0;
+        let dim = if first { self.embed_dim_per_stage[stage - 1] } else { self.embed_dim_per_stage[stage] };
+        let dim_out = self.embed_dim_per_stage[stage];
+        let window = if first { self.window_size_per_stage[stage - 1] } else { self.window_size_per_stage[stage] };
+        let window = if self.global_attention_blocks.contains(&total) { 0 } else { window };
+        let pools = stage > 0 && stage <= self.num_query_pool_stages && block == 0;
+        let query_stride = pools.then(|| self.query_stride.hw());
+        (dim, dim_out, self.num_attention_heads_per_stage[stage], window, query_stride)
+    }
+
+    /// MLP hidden width of a block of width `dim_out`.
+    pub fn mlp_hidden(&self, dim_out: usize) -> usize {
+        (dim_out as f64 * self.mlp_ratio) as usize
+    }
+}
+
+impl Sam2Config {
+    /// `facebook/sam2.1-hiera-large`: Hiera 144 wide, 2 heads, stages [2, 6, 36, 4],
+    /// global attention at blocks [23, 33, 43], windows [8, 4, 16, 8], 7x7 background
+    /// position grid; FPN 256; 1024x1024 input. (transformers defaults elsewhere.)
+    pub fn hiera_large() -> Self {
+        let mut cfg: Sam2Config = serde_json::from_str("{}").expect("all fields have defaults");
+        let bb = &mut cfg.vision_config.backbone_config;
+        bb.hidden_size = 144;
+        bb.blocks_per_stage = vec![2, 6, 36, 4];
+        bb.embed_dim_per_stage = vec![144, 288, 576, 1152];
+        bb.num_attention_heads_per_stage = vec![2, 4, 8, 16];
+        bb.window_size_per_stage = vec![8, 4, 16, 8];
+        bb.global_attention_blocks = vec![23, 33, 43];
+        bb.window_positional_embedding_background_size = [7, 7];
+        cfg.vision_config.backbone_channel_list = vec![1152, 576, 288, 144];
+        cfg
+    }
+
+    /// The model input side `S` (pixel_values are `[B, 3, S, S]`): the prompt encoder's image size.
+    pub fn input_size(&self) -> usize {
+        self.prompt_encoder_config.image_size.hw().0
+    }
+
+    /// The image-embedding grid `(h, w)` = prompt `image_size // patch_size`.
+    pub fn embedding_grid(&self) -> (usize, usize) {
+        let (ih, iw) = self.prompt_encoder_config.image_size.hw();
+        let (ph, pw) = self.prompt_encoder_config.patch_size.hw();
+        (ih / ph.max(1), iw / pw.max(1))
+    }
+
+    /// Checks everything this implementation (and transformers) depends on; `path` names the config.
+    pub fn validate(&self, path: &Path) -> Result<()> {
+        let err = |field: &str, msg: String| Err(Error::config(path, field, msg));
+        if self.model_type != "sam2" {
+            return err("model_type", format!("expected \"sam2\", found {:?}", self.model_type));
+        }
+        let v = &self.vision_config;
+        let bb = &v.backbone_config;
+        let stages = bb.blocks_per_stage.len();
+        if stages < 3 {
+            return err("vision_config.backbone_config.blocks_per_stage", format!("need at least 3 stages, found {stages}"));
+        }
+        for (name, len) in [
+            ("embed_dim_per_stage", bb.embed_dim_per_stage.len()),
+            ("num_attention_heads_per_stage", bb.num_attention_heads_per_stage.len()),
+            ("window_size_per_stage", bb.window_size_per_stage.len()),
+        ] {
+            if len != stages {
+                return err(&format!("vision_config.backbone_config.{name}"), format!("has {len} entries, blocks_per_stage has {stages}"));
+            }
+        }
+        if bb.blocks_per_stage.contains(&0) {
+            return err("vision_config.backbone_config.blocks_per_stage", "every stage needs at least one block".into());
+        }
+        if bb.hidden_size != bb.embed_dim_per_stage[0] {
+            return err(
+                "vision_config.backbone_config.hidden_size",
+                format!("must equal embed_dim_per_stage[0] = {}, found {}", bb.embed_dim_per_stage[0], bb.hidden_size),
+            );
+        }
+        if bb.window_size_per_stage[0] == 0 {
+            return err("vision_config.backbone_config.window_size_per_stage", "window_size_per_stage[0] must be positive (it sizes pos_embed_window)".into());
+        }
+        let (qh, qw) = bb.query_stride.hw();
+        if qh == 0 || qw == 0 {
+            return err("vision_config.backbone_config.query_stride", "must be positive".into());
+        }
+        let (kh, kw) = bb.patch_kernel_size.hw();
+        let (sh, sw) = bb.patch_stride.hw();
+        if kh == 0 || kw == 0 || sh == 0 || sw == 0 {
+            return err("vision_config.backbone_config.patch_kernel_size", "patch kernel and stride must be positive".into());
+        }
+        if Activation::from_name(&bb.hidden_act).is_none() {
+            return err("vision_config.backbone_config.hidden_act", format!("unsupported activation {:?}", bb.hidden_act));
+        }
+        let bg = bb.window_positional_embedding_background_size;
+        if bg[0] == 0 || bg[1] == 0 {
+            return err("vision_config.backbone_config.window_positional_embedding_background_size", "must be positive".into());
+        }
+        for (i, (s, b)) in bb.block_positions().into_iter().enumerate() {
+            let (dim, dim_out, heads, window, qs) = bb.block_layout(s, b, i);
+            if heads == 0 || dim_out % heads != 0 {
+                return err(
+                    "vision_config.backbone_config.num_attention_heads_per_stage",
+                    format!("stage {s}: width {dim_out} is not a positive multiple of {heads} heads"),
+                );
+            }
+            if let Some((qh, _)) = qs {
+                if dim == dim_out {
+                    // transformers only pools the residual through the projection that a width change brings.
+                    return err(
+                        "vision_config.backbone_config.embed_dim_per_stage",
+                        format!("stage {s} pools its queries, so its width must differ from the previous stage's ({dim})"),
+                    );
+                }
+                if window / qh == 0 {
+                    return err(
+                        "vision_config.backbone_config.global_attention_blocks",
+                        format!("block {i} pools its queries with window {window}: transformers needs a window of at least the query stride {qh} there (no global attention)"),
+                    );
+                }
+            }
+        }
+        if v.backbone_channel_list.len() != stages {
+            return err("vision_config.backbone_channel_list", format!("has {} entries, the trunk has {stages} stages", v.backbone_channel_list.len()));
+        }
+        for (j, &c) in v.backbone_channel_list.iter().enumerate() {
+            if c != bb.embed_dim_per_stage[stages - 1 - j] {
+                return err(
+                    "vision_config.backbone_channel_list",
+                    format!("entry {j} is {c}, but stage {} is {} wide (the list runs from the last stage)", stages - 1 - j, bb.embed_dim_per_stage[stages - 1 - j]),
+                );
+            }
+        }
+        if v.num_feature_levels != 3 {
+            return err("vision_config.num_feature_levels", format!("the mask decoder needs exactly 3 levels, found {}", v.num_feature_levels));
+        }
+        if v.backbone_feature_sizes.len() != 3 {
+            return err("vision_config.backbone_feature_sizes", format!("need 3 sizes, found {}", v.backbone_feature_sizes.len()));
+        }
+        if v.fpn_kernel_size == 0 || v.fpn_stride == 0 {
+            return err("vision_config.fpn_kernel_size", "neck kernel and stride must be positive".into());
+        }
+        let pe = &self.prompt_encoder_config;
+        let md = &self.mask_decoder_config;
+        let c = v.fpn_hidden_size;
+        if pe.hidden_size != c || md.hidden_size != c {
+            return err(
+                "mask_decoder_config.hidden_size",
+                format!("prompt encoder ({}) and mask decoder ({}) must be as wide as the FPN ({c})", pe.hidden_size, md.hidden_size),
+            );
+        }
+        if c % 8 != 0 || c < 8 {
+            return err("vision_config.fpn_hidden_size", format!("must be a positive multiple of 8, found {c}"));
+        }
+        if pe.hidden_size % 2 != 0 {
+            return err("prompt_encoder_config.hidden_size", "must be even".into());
+        }
+        if pe.num_point_embeddings < 4 {
+            return err("prompt_encoder_config.num_point_embeddings", format!("box corners use rows 2 and 3; found {}", pe.num_point_embeddings));
+        }
+        let (ih, iw) = pe.image_size.hw();
+        if ih != iw || ih == 0 {
+            return err("prompt_encoder_config.image_size", format!("must be square and positive, found {ih}x{iw}"));
+        }
+        let (ph, pw) = pe.patch_size.hw();
+        if ph == 0 || pw == 0 {
+            return err("prompt_encoder_config.patch_size", "must be positive".into());
+        }
+        if v.backbone_feature_sizes[2] != [self.embedding_grid().0, self.embedding_grid().1] {
+            return err(
+                "vision_config.backbone_feature_sizes",
+                format!("the lowest level {:?} must be the prompt encoder's grid {:?}", v.backbone_feature_sizes[2], self.embedding_grid()),
+            );
+        }
+        let internal = md.hidden_size / md.attention_downsample_rate.max(1);
+        if md.attention_downsample_rate == 0 || md.num_attention_heads == 0 || internal % md.num_attention_heads != 0 || c % md.num_attention_heads != 0 {
+            return err(
+                "mask_decoder_config.num_attention_heads",
+                format!("{} heads do not divide the attention widths {c} and {internal}", md.num_attention_heads),
+            );
+        }
+        if md.num_multimask_outputs == 0 && md.dynamic_multimask_via_stability {
+            return err("mask_decoder_config.num_multimask_outputs", "the stability fallback needs multimask outputs".into());
+        }
+        if md.iou_head_depth == 0 {
+            return err("mask_decoder_config.iou_head_depth", "must be positive".into());
+        }
+        Ok(())
+    }
+}

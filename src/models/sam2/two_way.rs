@@ -1,0 +1,260 @@
+//! The mask decoder's two-way transformer (`Sam2TwoWayTransformer`), its attention
+//! (`Sam2Attention`, with the inner width downsampled) and `Sam2FeedForward`, the
+//! MLP that the trunk, the two-way blocks and the decoder heads share.
+//!
+//! Weight names under `{prefix}` (hub = in-memory names):
+//!
+//! | module | tensors |
+//! |---|---|
+//! | `Sam2FeedForward` | `proj_in`, `layers.{i}` (`num_layers - 2` of them), `proj_out` |
+//! | `Sam2Attention` | `q_proj`, `k_proj`, `v_proj`, `o_proj` |
+//! | block `layers.{i}` | `self_attn`, `layer_norm1`, `cross_attn_token_to_image`, `layer_norm2`, `mlp`, `layer_norm3`, `layer_norm4`, `cross_attn_image_to_token` |
+//! | transformer | `layers.{i}`, `final_attn_token_to_image`, `layer_norm_final_attn` |
+
+use burn::tensor::Tensor;
+use burn::tensor::activation;
+use burn::tensor::module::attention;
+use burn::tensor::ops::AttentionModuleOptions;
+
+use crate::checkpoint::Weights;
+use crate::error::Result;
+use crate::nn::{Activation, LayerNorm, Linear};
+
+use super::config::MaskDecoderConfig;
+
+/// `Sam2FeedForward`: `proj_in`, `num_layers - 2` hidden layers, `proj_out`, the
+/// activation after every layer but the last, optionally a sigmoid at the end.
+#[derive(Debug)]
+pub struct FeedForward {
+    proj_in: Linear,
+    layers: Vec<Linear>,
+    proj_out: Linear,
+    act: Activation,
+    sigmoid_output: bool,
+}
+
+impl FeedForward {
+    /// Loads `{prefix}.proj_in`, `{prefix}.layers.{i}`, `{prefix}.proj_out`.
+    #[allow(clippy::too_many_arguments)]
+    pub fn load(
+        w: &mut Weights,
+        prefix: &str,
+        d_in: usize,
+        hidden: usize,
+        d_out: usize,
+        num_layers: usize,
+        act: Activation,
+        sigmoid_output: bool,
+    ) -> Result<Self> {
+        let proj_in = Linear::load(w, &format!("{prefix}.proj_in"), d_in, hidden, true)?;
+        let layers = (0..num_layers.saturating_sub(2))
+            .map(|i| Linear::load(w, &format!("{prefix}.layers.{i}"), hidden, hidden, true))
+            .collect::<Result<Vec<_>>>()?;
+        let proj_out = Linear::load(w, &format!("{prefix}.proj_out"), hidden, d_out, true)?;
+        Ok(FeedForward { proj_in, layers, proj_out, act, sigmoid_output })
+    }
+
+    /// Tensor names and shapes, for random checkpoints.
+    pub fn shapes(prefix: &str, d_in: usize, hidden: usize, d_out: usize, num_layers: usize) -> Vec<(String, Vec<usize>)> {
+        let mut v = linear_shapes(&format!("{prefix}.proj_in"), d_in, hidden);
+        for i in 0..num_layers.saturating_sub(2) {
+            v.extend(linear_shapes(&format!("{prefix}.layers.{i}"), hidden, hidden));
+        }
+        v.extend(linear_shapes(&format!("{prefix}.proj_out"), hidden, d_out));
+        v
+    }
+
+    /// `[..., d_in] -> [..., d_out]`.
+    pub fn forward<const D: usize>(&self, x: Tensor<D>) -> Tensor<D> {
+        let mut h = self.act.forward(self.proj_in.forward(x));
+        for l in &self.layers {
+            h = self.act.forward(l.forward(h));
+        }
+        let h = self.proj_out.forward(h);
+        if self.sigmoid_output { activation::sigmoid(h) } else { h }
+    }
+}
+
+/// `{prefix}.weight` `[d_out, d_in]` and `{prefix}.bias` `[d_out]`.
+pub fn linear_shapes(prefix: &str, d_in: usize, d_out: usize) -> Vec<(String, Vec<usize>)> {
+    vec![(format!("{prefix}.weight"), vec![d_out, d_in]), (format!("{prefix}.bias"), vec![d_out])]
+}
+
+/// `{prefix}.weight` and `{prefix}.bias`, both `[d]`.
+pub fn norm_shapes(prefix: &str, d: usize) -> Vec<(String, Vec<usize>)> {
+    vec![(format!("{prefix}.weight"), vec![d]), (format!("{prefix}.bias"), vec![d])]
+}
+
+/// `Sam2Attention`: q/k/v projected to `hidden / downsample_rate`, multi-head
+/// attention (scale `head_dim^-0.5`), projected back.
+#[derive(Debug)]
+struct Attention {
+    q: Linear,
+    k: Linear,
+    v: Linear,
+    o: Linear,
+    heads: usize,
+}
+
+impl Attention {
+    fn load(w: &mut Weights, prefix: &str, hidden: usize, internal: usize, heads: usize) -> Result<Self> {
+        Ok(Attention {
+            q: Linear::load(w, &format!("{prefix}.q_proj"), hidden, internal, true)?,
+            k: Linear::load(w, &format!("{prefix}.k_proj"), hidden, internal, true)?,
+            v: Linear::load(w, &format!("{prefix}.v_proj"), hidden, internal, true)?,
+            o: Linear::load(w, &format!("{prefix}.o_proj"), internal, hidden, true)?,
+            heads,
+        })
+    }
+
+    fn shapes(prefix: &str, hidden: usize, internal: usize) -> Vec<(String, Vec<usize>)> {
+        let mut v = Vec::new();
+        for n in ["q_proj", "k_proj", "v_proj"] {
+            v.extend(linear_shapes(&format!("{prefix}.{n}"), hidden, internal));
+        }
+        v.extend(linear_shapes(&format!("{prefix}.o_proj"), internal, hidden));
+        v
+    }
+
+    /// `query` `[B, Tq, C]`, `key`/`value` `[B, Tk, C]` -> `[B, Tq, C]`.
+    fn forward(&self, query: Tensor<3>, key: Tensor<3>, value: Tensor<3>) -> Tensor<3> {
+        let [b, tq, _] = query.dims();
+        let tk = key.dims()[1];
+        let internal = self.q.d_out();
+        let hd = internal / self.heads;
+        let split = |x: Tensor<3>, t: usize| x.reshape([b, t, self.heads, hd]).swap_dims(1, 2);
+        let q = split(self.q.forward(query), tq);
+        let k = split(self.k.forward(key), tk);
+        let v = split(self.v.forward(value), tk);
+        let a = attention(q, k, v, None, None, AttentionModuleOptions::default());
+        self.o.forward(a.swap_dims(1, 2).reshape([b, tq, internal]))
+    }
+}
+
+/// `Sam2TwoWayAttentionBlock`.
+#[derive(Debug)]
+struct TwoWayBlock {
+    self_attn: Attention,
+    layer_norm1: LayerNorm,
+    cross_attn_token_to_image: Attention,
+    layer_norm2: LayerNorm,
+    mlp: FeedForward,
+    layer_norm3: LayerNorm,
+    layer_norm4: LayerNorm,
+    cross_attn_image_to_token: Attention,
+    skip_first_layer_pe: bool,
+}
+
+/// `nn.LayerNorm`'s default epsilon, which the two-way transformer's norms keep.
+const TORCH_LN_EPS: f64 = 1e-5;
+
+impl TwoWayBlock {
+    fn load(w: &mut Weights, prefix: &str, cfg: &MaskDecoderConfig, skip_first_layer_pe: bool) -> Result<Self> {
+        let c = cfg.hidden_size;
+        let internal = c / cfg.attention_downsample_rate;
+        let heads = cfg.num_attention_heads;
+        let ln = |w: &mut Weights, n: &str| LayerNorm::load(w, &format!("{prefix}.{n}"), c, TORCH_LN_EPS);
+        Ok(TwoWayBlock {
+            self_attn: Attention::load(w, &format!("{prefix}.self_attn"), c, c, heads)?,
+            layer_norm1: ln(w, "layer_norm1")?,
+            cross_attn_token_to_image: Attention::load(w, &format!("{prefix}.cross_attn_token_to_image"), c, internal, heads)?,
+            layer_norm2: ln(w, "layer_norm2")?,
+            // As transformers builds it: the MLP depth is the number of two-way blocks.
+            mlp: FeedForward::load(w, &format!("{prefix}.mlp"), c, cfg.mlp_dim, c, cfg.num_hidden_layers, Activation::Relu, false)?,
+            layer_norm3: ln(w, "layer_norm3")?,
+            layer_norm4: ln(w, "layer_norm4")?,
+            cross_attn_image_to_token: Attention::load(w, &format!("{prefix}.cross_attn_image_to_token"), c, internal, heads)?,
+            skip_first_layer_pe,
+        })
+    }
+
+    fn shapes(prefix: &str, cfg: &MaskDecoderConfig) -> Vec<(String, Vec<usize>)> {
+        let c = cfg.hidden_size;
+        let internal = c / cfg.attention_downsample_rate;
+        let mut v = Attention::shapes(&format!("{prefix}.self_attn"), c, c);
+        v.extend(Attention::shapes(&format!("{prefix}.cross_attn_token_to_image"), c, internal));
+        v.extend(Attention::shapes(&format!("{prefix}.cross_attn_image_to_token"), c, internal));
+        v.extend(FeedForward::shapes(&format!("{prefix}.mlp"), c, cfg.mlp_dim, c, cfg.num_hidden_layers));
+        for n in ["layer_norm1", "layer_norm2", "layer_norm3", "layer_norm4"] {
+            v.extend(norm_shapes(&format!("{prefix}.{n}"), c));
+        }
+        v
+    }
+
+    fn forward(&self, queries: Tensor<3>, keys: Tensor<3>, query_pe: &Tensor<3>, key_pe: &Tensor<3>) -> (Tensor<3>, Tensor<3>) {
+        let queries = if self.skip_first_layer_pe {
+            // No residual here: the first block replaces the tokens by their self-attention.
+            self.self_attn.forward(queries.clone(), queries.clone(), queries)
+        } else {
+            let q = queries.clone() + query_pe.clone();
+            queries.clone() + self.self_attn.forward(q.clone(), q, queries)
+        };
+        let queries = self.layer_norm1.forward(queries);
+
+        let q = queries.clone() + query_pe.clone();
+        let k = keys.clone() + key_pe.clone();
+        let queries = self.layer_norm2.forward(queries + self.cross_attn_token_to_image.forward(q, k, keys.clone()));
+
+        let queries = self.layer_norm3.forward(queries.clone() + self.mlp.forward(queries));
+
+        let q = queries.clone() + query_pe.clone();
+        let k = keys.clone() + key_pe.clone();
+        let keys = self.layer_norm4.forward(keys + self.cross_attn_image_to_token.forward(k, q, queries.clone()));
+        (queries, keys)
+    }
+}
+
+/// `Sam2TwoWayTransformer`: tokens and image features attend to each other.
+#[derive(Debug)]
+pub struct TwoWayTransformer {
+    layers: Vec<TwoWayBlock>,
+    final_attn_token_to_image: Attention,
+    layer_norm_final_attn: LayerNorm,
+}
+
+impl TwoWayTransformer {
+    /// Loads `{prefix}.layers.{i}`, `{prefix}.final_attn_token_to_image`, `{prefix}.layer_norm_final_attn`.
+    pub fn load(w: &mut Weights, prefix: &str, cfg: &MaskDecoderConfig) -> Result<Self> {
+        let c = cfg.hidden_size;
+        let layers = (0..cfg.num_hidden_layers)
+            .map(|i| TwoWayBlock::load(w, &format!("{prefix}.layers.{i}"), cfg, i == 0))
+            .collect::<Result<Vec<_>>>()?;
+        Ok(TwoWayTransformer {
+            layers,
+            final_attn_token_to_image: Attention::load(
+                w,
+                &format!("{prefix}.final_attn_token_to_image"),
+                c,
+                c / cfg.attention_downsample_rate,
+                cfg.num_attention_heads,
+            )?,
+            layer_norm_final_attn: LayerNorm::load(w, &format!("{prefix}.layer_norm_final_attn"), c, TORCH_LN_EPS)?,
+        })
+    }
+
+    /// Tensor names and shapes, for random checkpoints.
+    pub fn shapes(prefix: &str, cfg: &MaskDecoderConfig) -> Vec<(String, Vec<usize>)> {
+        let c = cfg.hidden_size;
+        let mut v = Vec::new();
+        for i in 0..cfg.num_hidden_layers {
+            v.extend(TwoWayBlock::shapes(&format!("{prefix}.layers.{i}"), cfg));
+        }
+        v.extend(Attention::shapes(&format!("{prefix}.final_attn_token_to_image"), c, c / cfg.attention_downsample_rate));
+        v.extend(norm_shapes(&format!("{prefix}.layer_norm_final_attn"), c));
+        v
+    }
+
+    /// `tokens` `[B, T, C]` (also their positional embedding), `image` and
+    /// `image_pe` `[B, HW, C]` -> updated `(tokens, image)`.
+    pub fn forward(&self, tokens: Tensor<3>, image: Tensor<3>, image_pe: Tensor<3>) -> (Tensor<3>, Tensor<3>) {
+        let mut queries = tokens.clone();
+        let mut keys = image;
+        for layer in &self.layers {
+            (queries, keys) = layer.forward(queries, keys, &tokens, &image_pe);
+        }
+        let q = queries.clone() + tokens;
+        let k = keys.clone() + image_pe;
+        let attn = self.final_attn_token_to_image.forward(q, k, keys.clone());
+        (self.layer_norm_final_attn.forward(queries + attn), keys)
+    }
+}
