@@ -216,6 +216,124 @@ fn processor_parity() {
     }
 }
 
+/// The whole pipeline on the photograph with the `hiera4_s128` model: processor,
+/// model, post-processing, against transformers. Low-resolution logits and IoU at
+/// the parity bar; the full-size masks exactly, except where the expected
+/// upsampled logit is within the parity bar of the threshold.
+#[cfg(feature = "flex")]
+#[test]
+fn pipeline_parity() {
+    let device = Device::flex();
+    let dir = common::fixture_root("sam2").join("processor_chelsea");
+    let model = Sam2Model::from_checkpoint(common::fixture_root("sam2").join("hiera4_s128").join("checkpoint"), &device).unwrap();
+    let photo = load_png(&dir.join("photo.png"));
+    let (w, h) = photo.dimensions();
+    let (h, w) = (h as usize, w as usize);
+    let meta: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(dir.join("case.json")).unwrap()).unwrap();
+    let boxes: Vec<f32> = meta["boxes"][0].as_array().unwrap().iter().flat_map(|b| b.as_array().unwrap().iter().map(|v| v.as_f64().unwrap() as f32)).collect();
+    let n = boxes.len() / 4;
+    let mut exp = TensorFile::open(dir.join("expected.safetensors")).unwrap();
+    let exp_low = take(&mut exp, "pipeline_pred_masks");
+    let exp_iou = take(&mut exp, "pipeline_iou_scores");
+
+    let s = model.input_size();
+    let px = to_device(preprocess(&photo, s), [1, 3, s, s], &device);
+    let emb = model.image_embeddings(px).unwrap();
+    let pred = model.predict(&emb, &scale_boxes(&boxes, (h, w), s), n).unwrap();
+    check("pipeline pred_masks", &to_host(pred.pred_masks).unwrap().to_f32().unwrap(), &exp_low, 1e-3);
+    check("pipeline iou_scores", &to_host(pred.iou_scores).unwrap().to_f32().unwrap(), &exp_iou, 1e-3);
+
+    let seg = model.segment(&photo, &boxes).unwrap();
+    assert_eq!(seg.size, (h, w));
+    check("segment iou_scores", &seg.iou_scores, &exp_iou, 1e-3);
+    let (lh, lw) = (exp_low.shape[3], exp_low.shape[4]);
+    let low = exp_low.to_f32().unwrap();
+    let scale = low.iter().fold(1.0f32, |m, v| m.max(v.abs()));
+    let upsampled = lastmeter::nn::interpolate::resize(&low, n, (lh, lw), (h, w), lastmeter::nn::interpolate::Filter::Bilinear);
+    for i in 0..n {
+        let want = image::open(dir.join(format!("pipeline_mask_{i}.png"))).unwrap().to_luma8();
+        let mut flips = 0;
+        for p in 0..h * w {
+            if seg.masks[i * h * w + p] != (want.as_raw()[p] > 127) {
+                let v = upsampled[i * h * w + p];
+                assert!(v.abs() <= 1e-3 * scale, "mask {i} pixel {p}: differs where the expected logit is {v}");
+                flips += 1;
+            }
+        }
+        eprintln!("pipeline mask {i}: {flips} pixels on the threshold differ");
+    }
+}
+
+/// `lastmeter infer sam2` with bad inputs: one clear line, non-zero exit, no OUT.
+#[test]
+fn cli_errors() {
+    let case = common::fixture_root("sam2").join("hiera4_s128");
+    let tmp = common::tempdir();
+    let run = |inputs: &Path| {
+        let out = tmp.path().join("out.safetensors");
+        // LASTMETER_BIN overrides the binary (worktrees sharing one target dir overwrite each other's).
+        let bin = std::env::var_os("LASTMETER_BIN").map(PathBuf::from).unwrap_or_else(|| env!("CARGO_BIN_EXE_lastmeter").into());
+        let o = std::process::Command::new(bin)
+            .args(["infer", "sam2", "--checkpoint"])
+            .arg(case.join("checkpoint"))
+            .arg("--inputs")
+            .arg(inputs)
+            .arg("--output")
+            .arg(&out)
+            .output()
+            .unwrap();
+        let stderr = String::from_utf8_lossy(&o.stderr).into_owned();
+        assert!(!stderr.contains("panicked"), "panic: {stderr}");
+        (o.status.success(), stderr, out.exists())
+    };
+    let mut file = TensorFile::open(case.join("inputs.safetensors")).unwrap();
+    let px = take(&mut file, "pixel_values");
+    let boxes = take(&mut file, "input_boxes");
+    let bad_boxes = HostTensor::f32(vec![boxes.shape[0], 3, 2], vec![1.0; boxes.shape[0] * 6]);
+    let small_px = HostTensor::f32(vec![1, 3, 64, 64], vec![0.0; 3 * 64 * 64]);
+    for (label, tensors, needles) in [
+        ("boxes shape", vec![("pixel_values", px.clone()), ("input_boxes", bad_boxes)], vec!["input_boxes", "[2, N>=1, 4]"]),
+        ("pixel size", vec![("pixel_values", small_px), ("input_boxes", boxes.clone())], vec!["pixel_values", "128"]),
+        ("missing boxes", vec![("pixel_values", px.clone())], vec!["input_boxes"]),
+    ] {
+        let path = tmp.path().join("in.safetensors");
+        let list: Vec<(String, HostTensor)> = tensors.into_iter().map(|(k, t)| (k.to_string(), t)).collect();
+        lastmeter::checkpoint::write_safetensors(&path, &list).unwrap();
+        let (ok, stderr, out) = run(&path);
+        assert!(!ok && !out, "{label}: expected a failure without output");
+        for needle in needles {
+            assert!(stderr.contains(needle), "{label}: stderr lacks {needle:?}: {stderr}");
+        }
+        assert_eq!(stderr.trim().lines().count(), 1, "{label}: one line expected: {stderr}");
+    }
+    let (ok, stderr, out) = run(&case.join("inputs.safetensors"));
+    assert!(ok && out, "fixture inputs should succeed: {stderr}");
+}
+
+/// The video-model tensors a hub SAM2 checkpoint may carry are skipped, as
+/// transformers skips them; any other unknown tensor is an error.
+#[cfg(feature = "flex")]
+#[test]
+fn video_tensors_ignored_unknown_rejected() {
+    let device = Device::flex();
+    let src = common::fixture_root("sam2").join("hiera4_s128").join("checkpoint");
+    let config: Sam2Config = serde_json::from_str(&std::fs::read_to_string(src.join("config.json")).unwrap()).unwrap();
+    let load = |extra: &[&str]| {
+        let mut file = TensorFile::open(src.join("model.safetensors")).unwrap();
+        let mut tensors: std::collections::BTreeMap<String, HostTensor> =
+            file.remaining().into_iter().map(|k| (k.clone(), file.take(&k, &[]).unwrap())).collect();
+        for k in extra {
+            tensors.insert(k.to_string(), HostTensor::f32(vec![2, 3], vec![0.5; 6]));
+        }
+        let mut w = lastmeter::checkpoint::Weights::new(TensorFile::from_tensors("<edited>", tensors), &device);
+        Sam2Model::load(&mut w, config.clone()).and_then(|_| w.finish())
+    };
+    load(&["memory_attention.layers.0.self_attn.q_proj.weight", "mask_downsample.weight", "no_object_pointer", "occlusion_spatial_embedding_parameter"])
+        .unwrap();
+    let e = load(&["mask_decoder.extra.weight"]).unwrap_err().to_string();
+    assert!(e.contains("mask_decoder.extra.weight"), "{e}");
+}
+
 /// The real `facebook/sam2.1-hiera-large` architecture (random weights) at
 /// 1024x1024, one box: shapes and finiteness.
 #[test]
