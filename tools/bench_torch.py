@@ -2,6 +2,8 @@
 """PyTorch baselines for the criterion benches, same machine, same model sizes.
 
     python tools/bench_torch.py dinov2 [--threads N] [--runs 10]
+    python tools/bench_torch.py sam2_image      # hiera-large image embeddings, 1024x1024
+    python tools/bench_torch.py sam2_decoder    # prompt encoder + mask decoder, 1 box
 
 Prints the median and min wall time of a no_grad forward (after warm-up),
 f32 on CPU, torch.set_num_threads = cores unless --threads says otherwise.
