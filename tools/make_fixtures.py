@@ -16,9 +16,9 @@ import sys
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
-from fixtures import dinov2, sam2  # noqa: E402
+from fixtures import decoder, dinov2, interpolate, object_embedding, sam2  # noqa: E402
 
-MODELS = {"dinov2": dinov2, "sam2": sam2}
+MODELS = {"decoder": decoder, "dinov2": dinov2, "interpolate": interpolate, "object_embedding": object_embedding, "sam2": sam2}
 ROOT = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "tests", "fixtures")
 
 
