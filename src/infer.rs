@@ -16,6 +16,8 @@ pub enum ModelKind {
     Decoder,
     /// OWLv2 open-vocabulary detection.
     Owlv2,
+    /// SAM2.1 (Hiera), box prompts, single-mask output.
+    Sam2,
 }
 
 /// Runs `model` from `checkpoint` on the tensors of `inputs` and writes its
@@ -26,6 +28,7 @@ pub fn run(model: ModelKind, checkpoint: &Path, inputs: &Path, output: &Path, de
         ModelKind::Dinov2 => crate::models::dinov2::infer(checkpoint, inputs, device)?,
         ModelKind::Decoder => crate::models::decoder::infer(checkpoint, inputs, device)?,
         ModelKind::Owlv2 => crate::models::owlv2::infer(checkpoint, inputs, device)?,
+        ModelKind::Sam2 => crate::models::sam2::infer(checkpoint, inputs, device)?,
     };
     write_safetensors(output, &outputs)?;
     Ok(outputs)

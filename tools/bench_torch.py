@@ -4,6 +4,8 @@
     python tools/bench_torch.py dinov2|decoder [--threads N] [--runs 10]
     python tools/bench_torch.py owlv2        # vision tower + heads at 960
     python tools/bench_torch.py owlv2_text   # text tower, one prompt
+    python tools/bench_torch.py sam2_image      # hiera-large image embeddings, 1024x1024
+    python tools/bench_torch.py sam2_decoder    # prompt encoder + mask decoder, 1 box
 
 Prints the median and min wall time of a no_grad forward (after warm-up),
 f32 on CPU, torch.set_num_threads = cores unless --threads says otherwise.
@@ -63,6 +65,33 @@ def owlv2_text_case():
     """The text tower (+ projection) on one 16-token prompt."""
     model, ids, mask = _owlv2_base()
     return "owlv2 base16_text_one_prompt", lambda: model.owlv2.get_text_features(input_ids=ids, attention_mask=mask)
+def _sam2_large():
+    import sys
+
+    sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+    from fixtures.sam2 import hiera_large_config
+    from transformers import Sam2Model
+
+    cfg = hiera_large_config()
+    cfg._attn_implementation = "sdpa"
+    return Sam2Model(cfg).eval()
+
+
+def sam2_image_case():
+    model = _sam2_large()
+    x = torch.randn(1, 3, 1024, 1024)
+    return "sam2 hiera_large_1024_image_embeddings", lambda: model.get_image_embeddings(x)
+
+
+def sam2_decoder_case():
+    model = _sam2_large()
+    with torch.no_grad():
+        emb = model.get_image_embeddings(torch.randn(1, 3, 1024, 1024))
+    boxes = torch.tensor([[[212.0, 310.5, 640.0, 902.0]]])
+    return (
+        "sam2 hiera_large_prompt_and_mask_decoder_1_box",
+        lambda: model(image_embeddings=emb, input_boxes=boxes, multimask_output=False),
+    )
 
 
 def decoder_case():
@@ -78,7 +107,8 @@ def decoder_case():
     return "decoder released_b1_forward", lambda: model(cur_b, cur_e, goal_b, goal_e)
 
 
-CASES = {"decoder": decoder_case, "dinov2": dinov2_case, "owlv2": owlv2_case, "owlv2_text": owlv2_text_case}
+CASES = {"decoder": decoder_case, "dinov2": dinov2_case, "owlv2": owlv2_case, "owlv2_text": owlv2_text_case,
+         "sam2_image": sam2_image_case, "sam2_decoder": sam2_decoder_case}
 
 
 def main():

@@ -17,7 +17,7 @@ import sys
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
-from fixtures import decoder, dinov2, interpolate, object_embedding, owlv2  # noqa: E402
+from fixtures import decoder, dinov2, interpolate, object_embedding, owlv2, sam2  # noqa: E402
 
 MODELS = {
     "decoder": decoder,
@@ -25,6 +25,7 @@ MODELS = {
     "interpolate": interpolate,
     "object_embedding": object_embedding,
     "owlv2": owlv2,
+    "sam2": sam2,
 }
 ROOT = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "tests", "fixtures")
 

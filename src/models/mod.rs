@@ -3,3 +3,4 @@
 pub mod decoder;
 pub mod dinov2;
 pub mod owlv2;
+pub mod sam2;
