@@ -12,6 +12,8 @@ fn bench(c: &mut Criterion) {
     let x = Tensor::<4>::random([1, 3, 476, 476], Distribution::Normal(0.0, 1.0), &device);
     let mut g = c.benchmark_group("dinov2");
     g.sample_size(10);
+    // One forward takes seconds: flat sampling runs 10 iterations, not the 55 of linear sampling.
+    g.sampling_mode(criterion::SamplingMode::Flat);
     g.bench_function("vitl14_reg4_476_forward", |b| {
         b.iter(|| {
             let out = model.forward(x.clone()).unwrap();

@@ -20,6 +20,8 @@ fn bench(c: &mut Criterion) {
     let x = Tensor::<4>::random([1, 3, 960, 960], Distribution::Normal(0.0, 1.0), &device);
     let mut g = c.benchmark_group("owlv2");
     g.sample_size(10);
+    // One forward takes seconds: flat sampling runs 10 iterations, not the 55 of linear sampling.
+    g.sampling_mode(criterion::SamplingMode::Flat);
     g.bench_function("base16_960_vision_heads", |b| {
         b.iter(|| {
             let out = model.detect(x.clone(), &queries).unwrap();

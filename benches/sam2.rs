@@ -14,6 +14,8 @@ fn bench(c: &mut Criterion) {
     let x = Tensor::<4>::random([1, 3, 1024, 1024], Distribution::Normal(0.0, 1.0), &device);
     let mut g = c.benchmark_group("sam2");
     g.sample_size(10);
+    // One forward takes seconds: flat sampling runs 10 iterations, not the 55 of linear sampling.
+    g.sampling_mode(criterion::SamplingMode::Flat);
     g.bench_function("hiera_large_1024_image_embeddings", |b| {
         b.iter(|| {
             let emb = model.image_embeddings(x.clone()).unwrap();
