@@ -5,7 +5,6 @@ mod common;
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
-use std::process::Command;
 
 use lastmeter::checkpoint::{HostTensor, TensorFile, write_safetensors};
 
@@ -15,19 +14,7 @@ fn case() -> PathBuf {
 
 /// Runs `lastmeter infer dinov2`; returns (success, stderr, whether OUT exists).
 fn infer(ckpt: &Path, inputs: &Path, out_dir: &Path) -> (bool, String, bool) {
-    let out = out_dir.join("out.safetensors");
-    let o = Command::new(env!("CARGO_BIN_EXE_lastmeter"))
-        .args(["infer", "dinov2", "--checkpoint"])
-        .arg(ckpt)
-        .arg("--inputs")
-        .arg(inputs)
-        .arg("--output")
-        .arg(&out)
-        .output()
-        .unwrap();
-    let stderr = String::from_utf8_lossy(&o.stderr).into_owned();
-    assert!(!stderr.contains("panicked") && !stderr.contains("internal error"), "panic: {stderr}");
-    (o.status.success(), stderr, out.exists())
+    common::infer_cli("dinov2", ckpt, inputs, out_dir)
 }
 
 /// Copies the fixture checkpoint, letting `edit` change its tensors and config.

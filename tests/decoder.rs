@@ -5,7 +5,6 @@ mod common;
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
-use std::process::Command;
 
 use burn::tensor::{Device, Distribution, Tensor, TensorData};
 use lastmeter::checkpoint::{HostData, HostTensor, TensorFile, random_file, write_safetensors};
@@ -196,19 +195,7 @@ fn small_case() -> PathBuf {
 }
 
 fn run_cli(ckpt: &Path, inputs: &Path, out_dir: &Path) -> (bool, String, bool) {
-    let out = out_dir.join("out.safetensors");
-    let o = Command::new(env!("CARGO_BIN_EXE_lastmeter"))
-        .args(["infer", "decoder", "--checkpoint"])
-        .arg(ckpt)
-        .arg("--inputs")
-        .arg(inputs)
-        .arg("--output")
-        .arg(&out)
-        .output()
-        .unwrap();
-    let stderr = String::from_utf8_lossy(&o.stderr).into_owned();
-    assert!(!stderr.contains("panicked") && !stderr.contains("internal error"), "panic: {stderr}");
-    (o.status.success(), stderr, out.exists())
+    common::infer_cli("decoder", ckpt, inputs, out_dir)
 }
 
 fn expect_error(ckpt: &Path, inputs: &Path, dir: &Path, needles: &[&str]) {

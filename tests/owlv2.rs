@@ -35,17 +35,7 @@ fn masked_rel_err(key: &str, got: &[f32], exp: &[f32]) -> f32 {
 }
 
 fn compare(got: &Path, expected: &Path) -> Vec<(String, f32)> {
-    let mut got = TensorFile::open(got).unwrap();
-    let mut exp = TensorFile::open(expected).unwrap();
-    let mut out = Vec::new();
-    for key in exp.remaining() {
-        let e = exp.take(&key, &[]).unwrap();
-        let g = got.take(&key, &[]).unwrap_or_else(|err| panic!("{err}"));
-        assert_eq!(g.shape, e.shape, "{key}: shape");
-        out.push((key.clone(), masked_rel_err(&key, &g.to_f32().unwrap(), &e.to_f32().unwrap())));
-    }
-    assert!(got.remaining().is_empty(), "unexpected outputs {:?}", got.remaining());
-    out
+    common::compare_files_by(got, expected, masked_rel_err)
 }
 
 fn parity_on(name: &str, device: &Device, tol: f32) {
@@ -141,27 +131,16 @@ fn cli_infer_owlv2() {
     let case = common::fixture_root("owlv2").join("one_image_bf16");
     let dir = common::tempdir();
     let out = dir.path().join("out.safetensors");
-    let run = |inputs: &Path| {
-        std::process::Command::new(env!("CARGO_BIN_EXE_lastmeter"))
-            .args(["infer", "owlv2", "--checkpoint"])
-            .arg(case.join("checkpoint"))
-            .arg("--inputs")
-            .arg(inputs)
-            .arg("--output")
-            .arg(&out)
-            .output()
-            .unwrap()
-    };
-    let o = run(&case.join("inputs.safetensors"));
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let run = |inputs: &Path| common::infer_cli("owlv2", &case.join("checkpoint"), inputs, dir.path());
+    let (ok, stderr, _) = run(&case.join("inputs.safetensors"));
+    assert!(ok, "{stderr}");
     for (key, err) in compare(&out, &case.join("expected.safetensors")) {
         assert!(err <= 1e-3, "{key}: {err:e}");
     }
     std::fs::remove_file(&out).unwrap();
     // The checkpoint given as inputs: wrong tensors.
-    let o = run(&case.join("checkpoint").join("model.safetensors"));
-    let stderr = String::from_utf8_lossy(&o.stderr);
-    assert!(!o.status.success() && !out.exists());
+    let (ok, stderr, written) = run(&case.join("checkpoint").join("model.safetensors"));
+    assert!(!ok && !written);
     assert!(stderr.contains("pixel_values") && stderr.trim().lines().count() == 1, "{stderr}");
 }
 

@@ -269,23 +269,7 @@ fn pipeline_parity() {
 fn cli_errors() {
     let case = common::fixture_root("sam2").join("hiera4_s128");
     let tmp = common::tempdir();
-    let run = |inputs: &Path| {
-        let out = tmp.path().join("out.safetensors");
-        // LASTMETER_BIN overrides the binary (worktrees sharing one target dir overwrite each other's).
-        let bin = std::env::var_os("LASTMETER_BIN").map(PathBuf::from).unwrap_or_else(|| env!("CARGO_BIN_EXE_lastmeter").into());
-        let o = std::process::Command::new(bin)
-            .args(["infer", "sam2", "--checkpoint"])
-            .arg(case.join("checkpoint"))
-            .arg("--inputs")
-            .arg(inputs)
-            .arg("--output")
-            .arg(&out)
-            .output()
-            .unwrap();
-        let stderr = String::from_utf8_lossy(&o.stderr).into_owned();
-        assert!(!stderr.contains("panicked"), "panic: {stderr}");
-        (o.status.success(), stderr, out.exists())
-    };
+    let run = |inputs: &Path| common::infer_cli("sam2", &case.join("checkpoint"), inputs, tmp.path());
     let mut file = TensorFile::open(case.join("inputs.safetensors")).unwrap();
     let px = take(&mut file, "pixel_values");
     let boxes = take(&mut file, "input_boxes");

@@ -48,6 +48,11 @@ pub fn rel_err(got: &[f32], expected: &[f32]) -> f32 {
 /// Compares every tensor of `expected` with the same name in `got`; returns the
 /// worst relative error, panicking on a missing tensor or a shape mismatch.
 pub fn compare_files(got: &Path, expected: &Path) -> Vec<(String, f32)> {
+    compare_files_by(got, expected, |_, g, e| rel_err(g, e))
+}
+
+/// [`compare_files`] with a caller's error measure `err(key, got, expected)`.
+pub fn compare_files_by(got: &Path, expected: &Path, err: impl Fn(&str, &[f32], &[f32]) -> f32) -> Vec<(String, f32)> {
     let mut got = TensorFile::open(got).unwrap();
     let mut exp = TensorFile::open(expected).unwrap();
     let mut out = Vec::new();
@@ -55,7 +60,8 @@ pub fn compare_files(got: &Path, expected: &Path) -> Vec<(String, f32)> {
         let e = exp.take(&key, &[]).unwrap();
         let g = got.take(&key, &[]).unwrap_or_else(|err| panic!("{err}"));
         assert_eq!(g.shape, e.shape, "{key}: shape");
-        out.push((key, rel_err(&g.to_f32().unwrap(), &e.to_f32().unwrap())));
+        let value = err(&key, &g.to_f32().unwrap(), &e.to_f32().unwrap());
+        out.push((key, value));
     }
     assert!(got.remaining().is_empty(), "unexpected outputs {:?}", got.remaining());
     out
@@ -64,4 +70,22 @@ pub fn compare_files(got: &Path, expected: &Path) -> Vec<(String, f32)> {
 /// A fresh temporary directory.
 pub fn tempdir() -> tempfile::TempDir {
     tempfile::tempdir().unwrap()
+}
+
+/// Runs `lastmeter infer <model>` through the binary, writing `out_dir/out.safetensors`;
+/// returns (success, stderr, whether OUT exists). A panic or internal error fails the test.
+pub fn infer_cli(model: &str, ckpt: &Path, inputs: &Path, out_dir: &Path) -> (bool, String, bool) {
+    let out = out_dir.join("out.safetensors");
+    let o = std::process::Command::new(env!("CARGO_BIN_EXE_lastmeter"))
+        .args(["infer", model, "--checkpoint"])
+        .arg(ckpt)
+        .arg("--inputs")
+        .arg(inputs)
+        .arg("--output")
+        .arg(&out)
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&o.stderr).into_owned();
+    assert!(!stderr.contains("panicked") && !stderr.contains("internal error"), "panic: {stderr}");
+    (o.status.success(), stderr, out.exists())
 }
