@@ -1,7 +1,9 @@
 //! lastmeter: category-level last-meter navigation in pure Rust on burn.
 //!
-//! Perception models (DINOv2 with registers, ...) load Hugging Face
-//! checkpoints and reproduce transformers' outputs; see `SPEC.md` and
+//! Perception models (DINOv2 with registers, OWLv2, SAM2.1) and the score
+//! decoder load Hugging Face checkpoints and reproduce transformers' outputs
+//! ([`models`]); [`pipeline::Policy`] runs the control step end to end and
+//! [`serve`] keeps it running behind JSON lines. See `SPEC.md` and
 //! `INTERFACES.md` in the project's shared folder for the system they serve.
 
 pub mod checkpoint;
@@ -11,5 +13,6 @@ pub mod infer;
 pub mod models;
 pub mod nn;
 pub mod pipeline;
+pub mod serve;
 
 pub use error::{Error, Result};

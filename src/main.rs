@@ -1,16 +1,75 @@
 //! The `lastmeter` command line.
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::process::ExitCode;
+use std::time::Instant;
 
-use clap::{Parser, Subcommand};
+use clap::{Args, Parser, Subcommand, ValueEnum};
 use lastmeter::infer::ModelKind;
+use lastmeter::pipeline::{BoxChoice, IouKind, Models, Policy, PolicyConfig, Timings, ViewSet, debug};
 
 #[derive(Parser)]
 #[command(name = "lastmeter", version, about = "Last-meter navigation: DINOv2 + OWLv2 + SAM2.1 + score decoder on burn")]
 struct Cli {
     #[command(subcommand)]
     command: Command,
+}
+
+/// How the detector's box is chosen.
+#[derive(Clone, Copy, ValueEnum)]
+enum Choose {
+    /// Highest score (the released code).
+    Score,
+    /// Highest IoU with the previous box (`--previous-box`, or the last step in `serve`).
+    Previous,
+}
+
+/// Which IoU the auxiliary stop uses.
+#[derive(Clone, Copy, ValueEnum)]
+enum Iou {
+    /// Box IoU without +1 (the released code).
+    Box,
+    /// Mask IoU (the paper).
+    Mask,
+}
+
+/// The rules around the models (defaults: the released code).
+#[derive(Args)]
+struct PolicyArgs {
+    /// Compute device: cpu or wgpu (also flex, ndarray).
+    #[arg(long, default_value = "cpu")]
+    device: String,
+    /// Detection score threshold.
+    #[arg(long, default_value_t = 0.2)]
+    threshold: f32,
+    /// How the box prompt is chosen among the detections.
+    #[arg(long, value_enum, default_value = "score")]
+    choose: Choose,
+    /// IoU of the auxiliary stop.
+    #[arg(long, value_enum, default_value = "box")]
+    iou: Iou,
+    /// Turn the auxiliary stop off.
+    #[arg(long)]
+    no_aux_stop: bool,
+    /// Run DINOv2 on all four views, even those the mask does not touch (same result, slower).
+    #[arg(long)]
+    all_views: bool,
+}
+
+impl PolicyArgs {
+    fn config(&self) -> PolicyConfig {
+        let mut c = PolicyConfig { threshold: self.threshold, skip_unmasked_views: !self.all_views, ..PolicyConfig::default() };
+        c.box_choice = match self.choose {
+            Choose::Score => BoxChoice::HighestScore,
+            Choose::Previous => BoxChoice::ClosestToPrevious,
+        };
+        c.aux_stop.iou = match self.iou {
+            Iou::Box => IouKind::Box,
+            Iou::Mask => IouKind::Mask,
+        };
+        c.aux_stop.enabled = !self.no_aux_stop;
+        c
+    }
 }
 
 #[derive(Subcommand)]
@@ -32,6 +91,94 @@ enum Command {
         #[arg(long, default_value = "cpu")]
         device: String,
     },
+    /// One control step: goal and current views (0..3 .jpg/.jpeg/.png each) and a prompt -> one JSON object.
+    Step {
+        /// Weights directory: dinov2/, owlv2/ (+ tokenizer files), sam2/, decoder/.
+        #[arg(long)]
+        weights: PathBuf,
+        /// Directory with the goal views.
+        #[arg(long)]
+        goal: PathBuf,
+        /// Directory with the current views.
+        #[arg(long)]
+        current: PathBuf,
+        /// The target object ("chair"; a final "." is added when missing).
+        #[arg(long)]
+        prompt: String,
+        /// The previous step's box x1,y1,x2,y2 (used with --choose previous).
+        #[arg(long, value_delimiter = ',', value_name = "X1,Y1,X2,Y2")]
+        previous_box: Option<Vec<f32>>,
+        /// Write goal.png and current.png (masked panoramas with boxes) here.
+        #[arg(long)]
+        debug_dir: Option<PathBuf>,
+        #[command(flatten)]
+        policy: PolicyArgs,
+    },
+    /// Serve the policy as JSON lines on stdin/stdout (set_goal, step, reset, shutdown; see README).
+    Serve {
+        /// Weights directory.
+        #[arg(long)]
+        weights: PathBuf,
+        #[command(flatten)]
+        policy: PolicyArgs,
+    },
+    /// One step on the bundled photographs; with no weights installed, on the real architectures
+    /// with seeded random weights (the action is then meaningless).
+    Demo {
+        /// Weights directory; used when it holds all four checkpoints.
+        #[arg(long, default_value = "weights")]
+        weights: PathBuf,
+        /// Goal views.
+        #[arg(long, default_value = concat!(env!("CARGO_MANIFEST_DIR"), "/tests/fixtures/e2e/views/goal"))]
+        goal: PathBuf,
+        /// Current views.
+        #[arg(long, default_value = concat!(env!("CARGO_MANIFEST_DIR"), "/tests/fixtures/e2e/views/moved"))]
+        current: PathBuf,
+        /// The target object.
+        #[arg(long, default_value = "chair")]
+        prompt: String,
+        /// Seed of the random weights.
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// Write goal.png and current.png here.
+        #[arg(long)]
+        debug_dir: Option<PathBuf>,
+        #[command(flatten)]
+        policy: PolicyArgs,
+    },
+}
+
+/// Whether `dir` holds the four checkpoints of a weights directory.
+fn has_weights(dir: &Path) -> bool {
+    ["dinov2", "owlv2", "sam2", "decoder"].iter().all(|m| dir.join(m).join("config.json").is_file())
+}
+
+/// Set goal, step once, print the JSON (and debug images).
+fn one_step(
+    mut policy: Policy,
+    mut timings: Timings,
+    goal: &Path,
+    current: &Path,
+    prompt: &str,
+    previous_box: Option<[f32; 4]>,
+    debug_dir: Option<&Path>,
+) -> lastmeter::Result<serde_json::Value> {
+    let goal_views = timings.time("load_goal_views", || ViewSet::from_dir(goal))?;
+    let current_views = timings.time("load_current_views", || ViewSet::from_dir(current))?;
+    let t = Instant::now();
+    policy.set_goal(&goal_views, prompt)?;
+    timings.push("goal", t.elapsed().as_secs_f64() * 1e3);
+    policy.set_previous_box(previous_box);
+    let out = policy.step(&current_views)?;
+    timings.0.extend(out.timings.0.iter().cloned());
+    if let Some(dir) = debug_dir {
+        let g = policy.goal().expect("set above");
+        timings.time("debug_images", || debug::write(dir, &goal_views, &g.observation, &current_views, &out.current))?;
+    }
+    let mut json = out.to_json();
+    json["prompt"] = policy.goal().expect("set above").prompt.clone().into();
+    json["timings_ms"] = timings.to_json();
+    Ok(json)
 }
 
 fn run(cli: Cli) -> lastmeter::Result<()> {
@@ -44,6 +191,47 @@ fn run(cli: Cli) -> lastmeter::Result<()> {
             for (name, t) in &outputs {
                 println!("  {name} {:?}: {}", t.shape, lastmeter::infer::summary(t));
             }
+            Ok(())
+        }
+        Command::Step { weights, goal, current, prompt, previous_box, debug_dir, policy } => {
+            let device = lastmeter::device::parse(&policy.device)?;
+            let mut timings = Timings::default();
+            let p = timings.time("load_models", || Policy::load(&weights, &device, policy.config()))?;
+            let previous = match previous_box.as_deref() {
+                None => None,
+                Some(&[x1, y1, x2, y2]) => Some([x1, y1, x2, y2]),
+                Some(b) => return Err(lastmeter::Error::Input(format!("--previous-box: {} values, expected 4 (x1,y1,x2,y2)", b.len()))),
+            };
+            let json = one_step(p, timings, &goal, &current, &prompt, previous, debug_dir.as_deref())?;
+            println!("{json}");
+            Ok(())
+        }
+        Command::Serve { weights, policy } => {
+            let device = lastmeter::device::parse(&policy.device)?;
+            let mut p = Policy::load(&weights, &device, policy.config())?;
+            eprintln!("lastmeter serve: models loaded from {}; reading JSON lines on stdin", weights.display());
+            lastmeter::serve::serve(&mut p, std::io::stdin().lock(), std::io::stdout().lock())
+        }
+        Command::Demo { weights, goal, current, prompt, seed, debug_dir, policy } => {
+            let device = lastmeter::device::parse(&policy.device)?;
+            let mut timings = Timings::default();
+            let real = has_weights(&weights);
+            let models = if real {
+                eprintln!("lastmeter demo: weights from {}", weights.display());
+                timings.time("load_models", || Models::load(&weights, &device))?
+            } else {
+                eprintln!(
+                    "lastmeter demo: no weights in {} (run tools/fetch_weights.py): running the real architectures \
+                     (DINOv2 ViT-L/14-reg4, OWLv2 B/16 at 960, SAM2.1 Hiera-L, score decoder) on seeded random weights. \
+                     THE ACTION IS MEANINGLESS; this shows the pipeline and its timings only.",
+                    weights.display()
+                );
+                timings.time("random_models", || Models::random_real(seed, &device))?
+            };
+            let p = Policy::new(models, policy.config());
+            let mut json = one_step(p, timings, &goal, &current, &prompt, None, debug_dir.as_deref())?;
+            json["weights"] = if real { weights.display().to_string().into() } else { format!("random (seed {seed}): the action is meaningless").into() };
+            println!("{}", serde_json::to_string_pretty(&json).expect("json"));
             Ok(())
         }
     }

@@ -1,7 +1,7 @@
 //! `lastmeter infer` error paths: each bad input gives one clear message naming
 //! the file, the tensor and expected vs found, a non-zero exit, and no OUT.
 
-mod common;
+use crate::common;
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};

@@ -1,7 +1,7 @@
 //! Score-decoder parity against the PyTorch module of `tools/fixtures/decoder.py`,
 //! on every compiled backend, plus the `lastmeter infer decoder` error paths.
 
-mod common;
+use crate::common;
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};

@@ -1,6 +1,6 @@
 //! DINOv2-with-registers parity against transformers, on every compiled backend.
 
-mod common;
+use crate::common;
 
 use burn::tensor::{Device, Distribution, Tensor};
 use lastmeter::infer::{self, ModelKind};

@@ -2,7 +2,7 @@
 //! (PyTorch nearest resize, tight box, crop, adaptive average pool) on every
 //! compiled backend, and the mask geometry (tight boxes, CoM) on its edge cases.
 
-mod common;
+use crate::common;
 
 use burn::tensor::{Device, Tensor, TensorData};
 use lastmeter::checkpoint::{HostData, TensorFile};

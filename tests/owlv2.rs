@@ -1,7 +1,7 @@
 //! OWLv2 against transformers 5.27.1: the detector on every compiled backend, the CLIP
 //! tokenizer, pre-processing on a real photograph, post-processing and the box choice.
 
-mod common;
+use crate::common;
 
 use std::io::Read;
 use std::path::{Path, PathBuf};

@@ -1,7 +1,7 @@
 //! SAM2.1 parity against transformers (model, stage by stage, and the processor),
 //! on every compiled backend, plus the real hiera-large architecture's shapes.
 
-mod common;
+use crate::common;
 
 use std::path::{Path, PathBuf};
 

@@ -6,6 +6,13 @@
     python tools/bench_torch.py owlv2_text   # text tower, one prompt
     python tools/bench_torch.py sam2_image      # hiera-large image embeddings, 1024x1024
     python tools/bench_torch.py sam2_decoder    # prompt encoder + mask decoder, 1 box
+    python tools/bench_torch.py step_reference  # the whole step as the reference runs it (goal every step)
+    python tools/bench_torch.py step_cached     # the whole step with the goal computed once
+
+The step cases run tools/fixtures/e2e.py's TorchPipeline (SPEC.md section 2 with
+transformers models) at the real sizes with random weights on the bundled
+photographs (tests/fixtures/e2e/views), and print one run's per-stage times
+before the timed runs (as benches/step.rs does).
 
 Prints the median and min wall time of a no_grad forward (after warm-up),
 f32 on CPU, torch.set_num_threads = cores unless --threads says otherwise.
@@ -14,6 +21,7 @@ f32 on CPU, torch.set_num_threads = cores unless --threads says otherwise.
 import argparse
 import os
 import statistics
+import sys
 import time
 
 import torch
@@ -65,9 +73,9 @@ def owlv2_text_case():
     """The text tower (+ projection) on one 16-token prompt."""
     model, ids, mask = _owlv2_base()
     return "owlv2 base16_text_one_prompt", lambda: model.owlv2.get_text_features(input_ids=ids, attention_mask=mask)
-def _sam2_large():
-    import sys
 
+
+def _sam2_large():
     sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
     from fixtures.sam2 import hiera_large_config
     from transformers import Sam2Model
@@ -95,8 +103,6 @@ def sam2_decoder_case():
 
 
 def decoder_case():
-    import sys
-
     sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
     from fixtures.decoder import ScoreDecoder
 
@@ -107,8 +113,73 @@ def decoder_case():
     return "decoder released_b1_forward", lambda: model(cur_b, cur_e, goal_b, goal_e)
 
 
+def _real_pipeline():
+    """TorchPipeline at the real sizes (random init), with the committed CLIP tokenizer files."""
+    sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+    from transformers import (Dinov2WithRegistersConfig, Dinov2WithRegistersModel, Owlv2ImageProcessor,
+                              Owlv2Processor, Sam2ImageProcessor, Sam2Model, Sam2Processor)
+    from fixtures.decoder import ScoreDecoder
+    from fixtures.e2e import TorchPipeline, load_gz_tokenizer
+
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    dinov2 = Dinov2WithRegistersModel(Dinov2WithRegistersConfig(
+        hidden_size=1024, num_hidden_layers=24, num_attention_heads=16, patch_size=14, image_size=518,
+        num_register_tokens=4, layer_norm_eps=1e-6))
+    owlv2, _, _ = _owlv2_base()
+    sam2 = _sam2_large()
+    decoder = ScoreDecoder(embed_dim=1024, pool_size=8, box_hidden=512, hidden=1024)
+    tokenizer = load_gz_tokenizer(os.path.join(root, "tests", "fixtures", "owlv2", "tokenizer"))
+    owl_proc = Owlv2Processor(image_processor=Owlv2ImageProcessor(size={"height": 960, "width": 960}), tokenizer=tokenizer)
+    sam_proc = Sam2Processor(image_processor=Sam2ImageProcessor(size={"height": 1024, "width": 1024}))
+    pipe = TorchPipeline(dinov2.eval(), owlv2.eval(), owl_proc, sam2.eval(), sam_proc, decoder.eval())
+    views = os.path.join(root, "tests", "fixtures", "e2e", "views")
+    goal = TorchPipeline.load_views(os.path.join(views, "goal"))
+    current = TorchPipeline.load_views(os.path.join(views, "moved"))
+    return pipe, goal, current
+
+
+def _stage_timer(pipe):
+    """Wraps the pipeline's stages to record their wall times (ms) into the returned dict."""
+    times = {}
+    for name in ("detect", "segment", "encode"):
+        inner = getattr(pipe, name)
+
+        def timed(*a, _inner=inner, _name=name, **k):
+            t = time.perf_counter()
+            out = _inner(*a, **k)
+            times[_name] = times.get(_name, 0.0) + (time.perf_counter() - t) * 1e3
+            return out
+
+        setattr(pipe, name, timed)
+    return times
+
+
+def _step_case(cached):
+    pipe, goal, current = _real_pipeline()
+    prompt = pipe.prepare_prompt("chair")
+    times = _stage_timer(pipe)
+    with torch.no_grad():
+        goal_obs = pipe.observe(goal, prompt)
+        print(f"goal stages (ms): { {k: round(v, 1) for k, v in times.items()} }")
+        times.clear()
+        res = pipe.step(goal_obs, pipe.observe(current, prompt))
+        print(f"current stages (ms): { {k: round(v, 1) for k, v in times.items()} }, action {res['action']}")
+    if cached:
+        return "step real_size_warm_current_only", lambda: pipe.step(goal_obs, pipe.observe(current, prompt))
+    return "step real_size_reference_goal_and_current", lambda: pipe.step(pipe.observe(goal, prompt), pipe.observe(current, prompt))
+
+
+def step_reference_case():
+    return _step_case(cached=False)
+
+
+def step_cached_case():
+    return _step_case(cached=True)
+
+
 CASES = {"decoder": decoder_case, "dinov2": dinov2_case, "owlv2": owlv2_case, "owlv2_text": owlv2_text_case,
-         "sam2_image": sam2_image_case, "sam2_decoder": sam2_decoder_case}
+         "sam2_image": sam2_image_case, "sam2_decoder": sam2_decoder_case,
+         "step_reference": step_reference_case, "step_cached": step_cached_case}
 
 
 def main():

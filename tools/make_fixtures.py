@@ -9,6 +9,7 @@ saved with save_pretrained, plus the forward inputs and the expected outputs.
     python tools/make_fixtures.py --model dinov2    # one model
     python tools/make_fixtures.py --full DIR        # full-size DINOv2 case (not committed; see tests)
     python tools/make_fixtures.py --model owlv2 --full DIR   # full-size OWLv2 case
+    python tools/make_fixtures.py --model e2e      # end-to-end step fixture (tests/fixtures/e2e)
 """
 
 import argparse
@@ -17,14 +18,16 @@ import sys
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
-from fixtures import decoder, dinov2, interpolate, object_embedding, owlv2, sam2  # noqa: E402
+from fixtures import decoder, dinov2, e2e, interpolate, object_embedding, owlv2, pil_resize, sam2  # noqa: E402
 
 MODELS = {
     "decoder": decoder,
     "dinov2": dinov2,
+    "e2e": e2e,
     "interpolate": interpolate,
     "object_embedding": object_embedding,
     "owlv2": owlv2,
+    "pil_resize": pil_resize,
     "sam2": sam2,
 }
 ROOT = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "tests", "fixtures")

@@ -349,6 +349,11 @@ impl Dinov2Model {
         Ok(model)
     }
 
+    /// The device it runs on.
+    pub fn device(&self) -> &Device {
+        &self.device
+    }
+
     /// Number of tokens before the patch tokens (CLS + registers).
     pub fn prefix_tokens(&self) -> usize {
         1 + self.config.num_register_tokens

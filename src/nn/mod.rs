@@ -4,6 +4,7 @@ pub mod activation;
 pub mod interpolate;
 pub mod layer_norm;
 pub mod linear;
+pub mod resample_u8;
 
 pub use activation::Activation;
 pub use layer_norm::LayerNorm;

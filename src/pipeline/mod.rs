@@ -1,14 +1,20 @@
-//! The rules of one control step around the models (SPEC.md §2 steps 5-7):
-//! object-centric embeddings, the auxiliary stop and the action semantics.
+//! One control step (SPEC.md §2): views in ([`views`]), the models and rules
+//! around them ([`policy`]), object-centric embeddings, the auxiliary stop and
+//! the action semantics ([`object_embedding`], [`stop`]), and debug images.
 //!
 //! This module holds the two geometric types they share: a binary [`Mask`] in
 //! panorama (or feature-grid) pixels and an inclusive [`PixelBox`].
 
+pub mod debug;
 pub mod object_embedding;
+pub mod policy;
 pub mod stop;
+pub mod views;
 
 pub use object_embedding::{ObjectEmbedding, object_embedding, panorama_features};
+pub use policy::{BoxChoice, Goal, Models, Observation, Policy, PolicyConfig, StepOutcome, Timings};
 pub use stop::{Action, AuxStop, AuxStopSignal, Direction, Displacement, Episode, EpisodeStatus, IouKind, box_iou, center_of_mass, com_dx, mask_iou};
+pub use views::ViewSet;
 
 use crate::error::{Error, Result};
 

@@ -2,7 +2,9 @@
 //! the `tokenizers` crate (its `fancy-regex` engine: no C build).
 //!
 //! Loads the checkpoint's tokenizer files as Hugging Face writes them:
-//! `tokenizer.json`, or `vocab.json` + `merges.txt` (then the pipeline is built
+//! `tokenizer.json`, or `vocab.json` + `merges.txt`, either of the two also
+//! accepted gzipped (`vocab.json.gz`, `merges.txt.gz`: the CLIP vocabulary is
+//! 2 MB plain, 0.5 MB gzipped; the pipeline is built
 //! exactly as `CLIPTokenizer.__init__` builds it: NFC, whitespace runs to one
 //! space, lower-casing; CLIP's split regex, then byte-level pre-tokenisation;
 //! BPE with the `</w>` end-of-word suffix; start and end tokens around each
@@ -58,6 +60,26 @@ impl Default for SpecialTokens {
             model_max_length: None,
         }
     }
+}
+
+/// The text of `dir/name`, or of `dir/name.gz` decompressed; a not-found error names both.
+fn read_plain_or_gz(dir: &Path, name: &str) -> Result<(PathBuf, String)> {
+    use std::io::Read;
+    let plain = dir.join(name);
+    if plain.exists() {
+        return std::fs::read_to_string(&plain).map(|t| (plain.clone(), t)).map_err(|e| Error::io(&plain, e));
+    }
+    let gz = dir.join(format!("{name}.gz"));
+    if gz.exists() {
+        let file = std::fs::File::open(&gz).map_err(|e| Error::io(&gz, e))?;
+        let mut text = String::new();
+        flate2::read::GzDecoder::new(file).read_to_string(&mut text).map_err(|e| Error::io(&gz, e))?;
+        return Ok((gz, text));
+    }
+    Err(Error::io(
+        plain,
+        std::io::Error::new(std::io::ErrorKind::NotFound, format!("no tokenizer.json, and neither {name} nor {name}.gz is there")),
+    ))
 }
 
 fn read_json(path: &Path) -> Result<serde_json::Value> {
@@ -121,48 +143,59 @@ impl ClipTokenizer {
         let dir = dir.as_ref();
         let special = SpecialTokens::from_dir(dir)?;
         let json = dir.join("tokenizer.json");
-        let (inner, source) = if json.exists() {
-            (Tokenizer::from_file(&json).map_err(|e| tok_err(&json, e))?, json)
-        } else {
-            let (vocab, merges) = (dir.join("vocab.json"), dir.join("merges.txt"));
-            for p in [&vocab, &merges] {
-                if !p.exists() {
-                    return Err(Error::io(
-                        p,
-                        std::io::Error::new(std::io::ErrorKind::NotFound, "no tokenizer.json, and vocab.json + merges.txt are incomplete"),
-                    ));
-                }
-            }
-            (Self::build_from_vocab(&vocab, &merges, &special)?, vocab)
-        };
-        Self::finish(inner, special, default_max_length, &source)
+        if json.exists() {
+            let inner = Tokenizer::from_file(&json).map_err(|e| tok_err(&json, e))?;
+            return Self::finish(inner, special, default_max_length, &json);
+        }
+        let (vocab_path, vocab) = read_plain_or_gz(dir, "vocab.json")?;
+        let (merges_path, merges) = read_plain_or_gz(dir, "merges.txt")?;
+        let inner = Self::build_from_vocab(&vocab, &vocab_path, &merges, &merges_path, &special)?;
+        Self::finish(inner, special, default_max_length, &vocab_path)
     }
 
-    /// `CLIPTokenizer.__init__`'s pipeline around a BPE model read from `vocab.json` + `merges.txt`.
-    fn build_from_vocab(vocab: &Path, merges: &Path, special: &SpecialTokens) -> Result<Tokenizer> {
-        let utf8 = |p: &Path| p.to_str().map(str::to_string).ok_or_else(|| tok_err(p, "path is not UTF-8"));
-        let bpe = BPE::from_file(&utf8(vocab)?, &utf8(merges)?)
+    /// A tokenizer from the text of `vocab.json` and `merges.txt` (e.g. files embedded in the
+    /// binary), with these special tokens; `label` names the source in error messages.
+    pub fn from_vocab_merges(vocab_json: &str, merges_txt: &str, special: SpecialTokens, default_max_length: usize, label: &Path) -> Result<Self> {
+        let inner = Self::build_from_vocab(vocab_json, label, merges_txt, label, &special)?;
+        Self::finish(inner, special, default_max_length, label)
+    }
+
+    /// `CLIPTokenizer.__init__`'s pipeline around a BPE model from `vocab.json` + `merges.txt` text.
+    fn build_from_vocab(vocab: &str, vocab_path: &Path, merges: &str, merges_path: &Path, special: &SpecialTokens) -> Result<Tokenizer> {
+        let vocab: std::collections::HashMap<String, u32> =
+            serde_json::from_str(vocab).map_err(|e| Error::Json { path: vocab_path.to_path_buf(), source: e })?;
+        // As tokenizers' own reader: skip the `#version` header, two tokens per line.
+        let mut pairs = Vec::new();
+        for (rank, line) in merges.lines().filter(|l| !l.starts_with("#version")).enumerate() {
+            match line.split(' ').collect::<Vec<_>>()[..] {
+                [a, b] => pairs.push((a.to_string(), b.to_string())),
+                _ => return Err(tok_err(merges_path, format!("merge {} is {line:?}, expected two tokens separated by one space", rank + 1))),
+            }
+        }
+        let vocab: tokenizers::models::bpe::Vocab = vocab.into_iter().collect();
+        let bpe = BPE::builder()
+            .vocab_and_merges(vocab, pairs)
             .continuing_subword_prefix(String::new())
             .end_of_word_suffix("</w>".into())
             .unk_token(special.unk.clone())
             .fuse_unk(false)
             .build()
-            .map_err(|e| tok_err(vocab, e))?;
+            .map_err(|e| tok_err(vocab_path, e))?;
         let mut tok = Tokenizer::new(bpe);
         let replace = Replace::new(tokenizers::normalizers::replace::ReplacePattern::Regex(r"\s+".into()), " ")
-            .map_err(|e| tok_err(vocab, e))?;
+            .map_err(|e| tok_err(vocab_path, e))?;
         tok.with_normalizer(Some(tokenizers::normalizers::Sequence::new(vec![
             NormalizerWrapper::NFC(NFC),
             NormalizerWrapper::Replace(replace),
             NormalizerWrapper::Lowercase(Lowercase),
         ])));
         let split = Split::new(SplitPattern::Regex(CLIP_PATTERN.into()), SplitDelimiterBehavior::Removed, true)
-            .map_err(|e| tok_err(vocab, e))?;
+            .map_err(|e| tok_err(vocab_path, e))?;
         tok.with_pre_tokenizer(Some(tokenizers::pre_tokenizers::sequence::Sequence::new(vec![
             PreTokenizerWrapper::Split(split),
             PreTokenizerWrapper::ByteLevel(ByteLevel::new(false, true, true)),
         ])));
-        let id = |t: &str| tok.token_to_id(t).ok_or_else(|| tok_err(vocab, format!("special token {t:?} is not in the vocabulary")));
+        let id = |t: &str| tok.token_to_id(t).ok_or_else(|| tok_err(vocab_path, format!("special token {t:?} is not in the vocabulary")));
         let (bos, eos) = (id(&special.bos)?, id(&special.eos)?);
         tok.with_post_processor(Some(
             RobertaProcessing::new((special.eos.clone(), eos), (special.bos.clone(), bos)).trim_offsets(false).add_prefix_space(false),
@@ -170,7 +203,7 @@ impl ClipTokenizer {
         Ok(tok)
     }
 
-    fn finish(mut inner: Tokenizer, special: SpecialTokens, default_max_length: usize, source: &PathBuf) -> Result<Self> {
+    fn finish(mut inner: Tokenizer, special: SpecialTokens, default_max_length: usize, source: &Path) -> Result<Self> {
         // transformers registers every special token its config names (even one missing from
         // tokenizer.json's added tokens), so each is matched as a whole in the raw text.
         let tokens: Vec<AddedToken> =

@@ -1,0 +1,70 @@
+//! `--debug-dir`: PNGs of what a step saw. For goal and current: the panorama
+//! with everything outside the mask dimmed to a quarter, the mask's tight box
+//! (green for current, red for goal) and the detector's box (yellow), and the
+//! other observation's box for comparison.
+
+use std::path::Path;
+
+use image::{Rgb, RgbImage};
+
+use super::policy::Observation;
+use super::views::ViewSet;
+use crate::error::{Error, Result};
+
+const CURRENT: Rgb<u8> = Rgb([0, 220, 0]);
+const GOAL: Rgb<u8> = Rgb([230, 30, 30]);
+const DETECTION: Rgb<u8> = Rgb([250, 220, 0]);
+
+/// Draws a 2-pixel rectangle outline (inclusive corners), clipped to the image.
+fn rectangle(img: &mut RgbImage, b: [f32; 4], color: Rgb<u8>) {
+    let (w, h) = (img.width() as i64, img.height() as i64);
+    let [x1, y1, x2, y2] = b.map(|v| v.round() as i64);
+    if x2 < x1 || y2 < y1 || (x1, y1, x2, y2) == (0, 0, 0, 0) {
+        return;
+    }
+    let mut put = |x: i64, y: i64| {
+        if (0..w).contains(&x) && (0..h).contains(&y) {
+            img.put_pixel(x as u32, y as u32, color);
+        }
+    };
+    for t in 0..2 {
+        for x in x1..=x2 {
+            put(x, y1 + t);
+            put(x, y2 - t);
+        }
+        for y in y1..=y2 {
+            put(x1 + t, y);
+            put(x2 - t, y);
+        }
+    }
+}
+
+/// The masked panorama of one observation with its boxes and `other`'s tight box.
+pub fn render(views: &ViewSet, obs: &Observation, own: Rgb<u8>, other_box: [f32; 4], other: Rgb<u8>) -> RgbImage {
+    let mut img = views.panorama_rgb();
+    let w = img.width() as usize;
+    for (i, px) in img.pixels_mut().enumerate() {
+        if !obs.mask.get(i / w, i % w) {
+            px.0 = px.0.map(|c| c / 4);
+        }
+    }
+    if let Some(d) = &obs.detection {
+        rectangle(&mut img, d.bbox, DETECTION);
+    }
+    rectangle(&mut img, other_box, other);
+    rectangle(&mut img, obs.box_or_zeros(), own);
+    img
+}
+
+/// Writes `goal.png` and `current.png` into `dir` (created if needed).
+pub fn write(dir: &Path, goal_views: &ViewSet, goal: &Observation, current_views: &ViewSet, current: &Observation) -> Result<()> {
+    std::fs::create_dir_all(dir).map_err(|e| Error::io(dir, e))?;
+    for (name, img) in [
+        ("goal.png", render(goal_views, goal, GOAL, current.box_or_zeros(), CURRENT)),
+        ("current.png", render(current_views, current, CURRENT, goal.box_or_zeros(), GOAL)),
+    ] {
+        let path = dir.join(name);
+        img.save(&path).map_err(|e| Error::Input(format!("{}: cannot write the debug image: {e}", path.display())))?;
+    }
+    Ok(())
+}
