@@ -67,9 +67,9 @@ fn f32s(v: &Value) -> Vec<f32> {
 fn boxes_close(what: &str, got: &Value, expected: &Value) {
     let (g, e) = (f32s(got), f32s(expected));
     assert_eq!(g.len(), 4, "{what}: {got}");
-    for (a, b) in g.iter().zip(&e) {
-        assert!((a - b).abs() <= 1.0, "{what}: {got} vs expected {expected} (more than 1 px apart)");
-    }
+    let worst = g.iter().zip(&e).fold(0.0f32, |m, (a, b)| m.max((a - b).abs()));
+    assert!(worst <= 1.0, "{what}: {got} vs expected {expected} (more than 1 px apart)");
+    eprintln!("{what}: {got}, {worst} px from PyTorch's");
 }
 
 fn logits_close(what: &str, got: &Value, expected: &Value) {
@@ -306,4 +306,26 @@ fn bad_step_inputs_are_clear_errors() {
     std::fs::write(&cfg_path, cfg.to_string()).unwrap();
     let (ok, e) = call(base(&goal, "chair", &partial));
     assert!(!ok && e.contains("embed_dim"), "{e}");
+}
+
+/// The same step on the GPU backend (lavapipe in CI): decisions exact, logits within 1e-2.
+#[cfg(feature = "wgpu")]
+#[test]
+fn step_on_wgpu_matches_pytorch() {
+    let c = case("moved");
+    let device = lastmeter::device::parse("wgpu").unwrap();
+    let mut p = Policy::new(Models::load(root().join("weights"), &device).unwrap(), PolicyConfig::default());
+    let goal = ViewSet::from_dir(root().join(c["goal"].as_str().unwrap())).unwrap();
+    let current = ViewSet::from_dir(root().join(c["current"].as_str().unwrap())).unwrap();
+    p.set_goal(&goal, c["prompt"].as_str().unwrap()).unwrap();
+    let got = p.step(&current).unwrap().to_json();
+    for key in ["action", "classes", "aux_stop", "stop"] {
+        assert_eq!(got[key], c[key], "wgpu: {key}");
+    }
+    boxes_close("wgpu: box", &got["box"], &c["current_obs"]["box"]);
+    boxes_close("wgpu: goal_box", &got["goal_box"], &c["goal_obs"]["box"]);
+    let flat = |v: &Value| v.as_array().unwrap().iter().flat_map(f32s).collect::<Vec<_>>();
+    let worst = flat(&got["logits"]).iter().zip(flat(&c["logits"])).fold(0.0f32, |m, (a, b)| m.max((a - b).abs()));
+    eprintln!("wgpu: logits max abs diff {worst:.2e}");
+    assert!(worst <= 1e-2, "wgpu: logits {} vs {}: {worst:e}", got["logits"], c["logits"]);
 }

@@ -10,6 +10,7 @@ saved with save_pretrained, plus the forward inputs and the expected outputs.
     python tools/make_fixtures.py --full DIR        # full-size DINOv2 case (not committed; see tests)
     python tools/make_fixtures.py --model owlv2 --full DIR   # full-size OWLv2 case
     python tools/make_fixtures.py --model e2e      # end-to-end step fixture (tests/fixtures/e2e)
+    python tools/make_fixtures.py --model pil_resize   # Pillow's view resize on the committed photographs
 """
 
 import argparse
