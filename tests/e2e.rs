@@ -15,8 +15,10 @@ use serde_json::Value;
 
 use crate::common;
 
+/// The e2e fixture: `tests/fixtures/e2e`, or `$LASTMETER_E2E_DIR` (an e2e.py output made with
+/// other seeds, kept outside the repository).
 fn root() -> PathBuf {
-    common::fixture_root("e2e")
+    std::env::var_os("LASTMETER_E2E_DIR").map_or_else(|| common::fixture_root("e2e"), PathBuf::from)
 }
 
 fn cases() -> Vec<Value> {
