@@ -38,11 +38,7 @@ fn weights_for(case: &Value, tmp: &Path) -> PathBuf {
     let Some(patch) = case["owlv2_patch"].as_object() else { return src };
     let dst = tmp.join("weights");
     for model in ["dinov2", "owlv2", "sam2", "decoder"] {
-        std::fs::create_dir_all(dst.join(model)).unwrap();
-        for entry in std::fs::read_dir(src.join(model)).unwrap() {
-            let p = entry.unwrap().path();
-            std::fs::copy(&p, dst.join(model).join(p.file_name().unwrap())).unwrap();
-        }
+        common::copy_dir(&src.join(model), &dst.join(model));
     }
     let file = dst.join("owlv2").join("model.safetensors");
     let mut f = TensorFile::open(&file).unwrap();
@@ -288,20 +284,12 @@ fn bad_step_inputs_are_clear_errors() {
     // A weights directory without the decoder.
     let partial = tmp.path().join("weights");
     for m in ["dinov2", "owlv2", "sam2"] {
-        std::fs::create_dir_all(partial.join(m)).unwrap();
-        for entry in std::fs::read_dir(weights.join(m)).unwrap() {
-            let p = entry.unwrap().path();
-            std::fs::copy(&p, partial.join(m).join(p.file_name().unwrap())).unwrap();
-        }
+        common::copy_dir(&weights.join(m), &partial.join(m));
     }
     let (ok, e) = call(base(&goal, "chair", &partial));
     assert!(!ok && e.contains("decoder"), "{e}");
     // A decoder whose embed_dim does not match DINOv2's width.
-    std::fs::create_dir_all(partial.join("decoder")).unwrap();
-    for entry in std::fs::read_dir(weights.join("decoder")).unwrap() {
-        let p = entry.unwrap().path();
-        std::fs::copy(&p, partial.join("decoder").join(p.file_name().unwrap())).unwrap();
-    }
+    common::copy_dir(&weights.join("decoder"), &partial.join("decoder"));
     let cfg_path = partial.join("decoder").join("config.json");
     let mut cfg: Value = serde_json::from_str(&std::fs::read_to_string(&cfg_path).unwrap()).unwrap();
     cfg["embed_dim"] = Value::from(cfg["embed_dim"].as_u64().unwrap() * 2);

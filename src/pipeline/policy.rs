@@ -100,16 +100,6 @@ impl Timings {
         self.0.push((name.to_string(), ms));
     }
 
-    /// The time of `name`, if recorded.
-    pub fn get(&self, name: &str) -> Option<f64> {
-        self.0.iter().find(|(n, _)| n == name).map(|(_, v)| *v)
-    }
-
-    /// Sum of all stages.
-    pub fn total(&self) -> f64 {
-        self.0.iter().map(|(_, v)| v).sum()
-    }
-
     /// A JSON object `{stage: ms}`.
     pub fn to_json(&self) -> Value {
         Value::Object(self.0.iter().map(|(k, v)| (k.clone(), json!(round3(*v)))).collect())

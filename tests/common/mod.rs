@@ -67,6 +67,15 @@ pub fn compare_files_by(got: &Path, expected: &Path, err: impl Fn(&str, &[f32], 
     out
 }
 
+/// Copies the files of `src` (not recursively) into `dst`, creating it.
+pub fn copy_dir(src: &Path, dst: &Path) {
+    std::fs::create_dir_all(dst).unwrap();
+    for entry in std::fs::read_dir(src).unwrap_or_else(|e| panic!("{}: {e}", src.display())) {
+        let p = entry.unwrap().path();
+        std::fs::copy(&p, dst.join(p.file_name().unwrap())).unwrap();
+    }
+}
+
 /// A fresh temporary directory.
 pub fn tempdir() -> tempfile::TempDir {
     tempfile::tempdir().unwrap()
