@@ -13,6 +13,7 @@ pub mod infer;
 pub mod models;
 pub mod nn;
 pub mod pipeline;
+pub mod runtime;
 pub mod serve;
 
 pub use error::{Error, Result};

@@ -6,6 +6,7 @@ use std::time::Instant;
 
 use clap::{Args, Parser, Subcommand, ValueEnum};
 use lastmeter::infer::ModelKind;
+use lastmeter::runtime::Precision;
 use lastmeter::pipeline::{BoxChoice, IouKind, Models, Policy, PolicyConfig, Timings, ViewSet, debug};
 
 #[derive(Parser)]
@@ -33,12 +34,34 @@ enum Iou {
     Mask,
 }
 
-/// The rules around the models (defaults: the released code).
+/// Options every compute command takes (INTERFACES.md).
 #[derive(Args)]
-struct PolicyArgs {
+struct ComputeArgs {
     /// Compute device: cpu or wgpu (also flex, ndarray).
     #[arg(long, default_value = "cpu")]
     device: String,
+    /// CPU threads for every CPU op (default: all cores).
+    #[arg(long)]
+    threads: Option<usize>,
+    /// Arithmetic of the matmul-heavy layers.
+    #[arg(long, value_enum, default_value = "f32")]
+    precision: Precision,
+}
+
+impl ComputeArgs {
+    /// Applies the thread count and precision; returns the device.
+    fn init(&self) -> lastmeter::Result<burn::tensor::Device> {
+        self.precision.check()?;
+        lastmeter::runtime::set_threads(self.threads)?;
+        lastmeter::device::parse(&self.device)
+    }
+}
+
+/// The rules around the models (defaults: the released code).
+#[derive(Args)]
+struct PolicyArgs {
+    #[command(flatten)]
+    compute: ComputeArgs,
     /// Detection score threshold.
     #[arg(long, default_value_t = 0.2)]
     threshold: f32,
@@ -87,9 +110,8 @@ enum Command {
         /// Where to write the outputs (written only on success).
         #[arg(long)]
         output: PathBuf,
-        /// Compute device: cpu or wgpu (also flex, ndarray).
-        #[arg(long, default_value = "cpu")]
-        device: String,
+        #[command(flatten)]
+        compute: ComputeArgs,
     },
     /// One control step: goal and current views (0..3 .jpg/.jpeg/.png each) and a prompt -> one JSON object.
     Step {
@@ -183,8 +205,8 @@ fn one_step(
 
 fn run(cli: Cli) -> lastmeter::Result<()> {
     match cli.command {
-        Command::Infer { model, checkpoint, inputs, output, device } => {
-            let device = lastmeter::device::parse(&device)?;
+        Command::Infer { model, checkpoint, inputs, output, compute } => {
+            let device = compute.init()?;
             let outputs = lastmeter::infer::run(model, &checkpoint, &inputs, &output, &device)?;
             // A short account of what was computed; the tensors themselves are in OUT.
             println!("wrote {}", output.display());
@@ -194,7 +216,7 @@ fn run(cli: Cli) -> lastmeter::Result<()> {
             Ok(())
         }
         Command::Step { weights, goal, current, prompt, previous_box, debug_dir, policy } => {
-            let device = lastmeter::device::parse(&policy.device)?;
+            let device = policy.compute.init()?;
             let mut timings = Timings::default();
             let p = timings.time("load_models", || Policy::load(&weights, &device, policy.config()))?;
             let previous = match previous_box.as_deref() {
@@ -207,13 +229,13 @@ fn run(cli: Cli) -> lastmeter::Result<()> {
             Ok(())
         }
         Command::Serve { weights, policy } => {
-            let device = lastmeter::device::parse(&policy.device)?;
+            let device = policy.compute.init()?;
             let mut p = Policy::load(&weights, &device, policy.config())?;
             eprintln!("lastmeter serve: models loaded from {}; reading JSON lines on stdin", weights.display());
             lastmeter::serve::serve(&mut p, std::io::stdin().lock(), std::io::stdout().lock())
         }
         Command::Demo { weights, goal, current, prompt, seed, debug_dir, policy } => {
-            let device = lastmeter::device::parse(&policy.device)?;
+            let device = policy.compute.init()?;
             let mut timings = Timings::default();
             let real = has_weights(&weights);
             let models = if real {
