@@ -6,6 +6,7 @@
 //! [`serve`] keeps it running behind JSON lines. See `SPEC.md` and
 //! `INTERFACES.md` in the project's shared folder for the system they serve.
 
+pub mod bench;
 pub mod checkpoint;
 pub mod device;
 pub mod error;

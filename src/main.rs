@@ -144,6 +144,22 @@ enum Command {
         #[command(flatten)]
         policy: PolicyArgs,
     },
+    /// Time one model (real size, seeded random weights) or the warm step: N runs of one loaded
+    /// model, one JSON line (median, min, every run, peak RSS). `tools/compare_speed.py` runs it
+    /// beside the same work in PyTorch.
+    Bench {
+        /// What to time.
+        #[arg(value_enum)]
+        case: lastmeter::bench::Case,
+        /// Timed runs.
+        #[arg(long, default_value_t = 5)]
+        runs: usize,
+        /// Untimed runs first.
+        #[arg(long, default_value_t = 1)]
+        warmup: usize,
+        #[command(flatten)]
+        compute: ComputeArgs,
+    },
     /// One step on the bundled photographs; with no weights installed, on the real architectures
     /// with seeded random weights (the action is then meaningless).
     Demo {
@@ -233,6 +249,12 @@ fn run(cli: Cli) -> lastmeter::Result<()> {
             let mut p = Policy::load(&weights, &device, policy.config())?;
             eprintln!("lastmeter serve: models loaded from {}; reading JSON lines on stdin", weights.display());
             lastmeter::serve::serve(&mut p, std::io::stdin().lock(), std::io::stdout().lock())
+        }
+        Command::Bench { case, runs, warmup, compute } => {
+            let device = compute.init()?;
+            let report = lastmeter::bench::run(case, &device, runs, warmup)?;
+            println!("{}", report.to_json());
+            Ok(())
         }
         Command::Demo { weights, goal, current, prompt, seed, debug_dir, policy } => {
             let device = policy.compute.init()?;

@@ -8,14 +8,12 @@
 use std::collections::HashMap;
 use std::sync::Mutex;
 
-use burn::module::Param;
-use burn::tensor::module::attention;
-use burn::tensor::ops::AttentionModuleOptions;
 use burn::tensor::{Device, Tensor};
 use serde::Deserialize;
 
 use crate::checkpoint::{Checkpoint, Weights, to_device};
 use crate::error::{Error, Result};
+use crate::nn::attention::{Operand, multi_head};
 use crate::nn::interpolate::{Filter, resize};
 use crate::nn::{Activation, LayerNorm, Linear};
 
@@ -183,15 +181,23 @@ enum Ffn {
 }
 
 impl Ffn {
-    fn forward(&self, x: Tensor<3>) -> Tensor<3> {
+    /// `residual + layer_scale2 * ffn(x)` (the scale lives in the output layer).
+    fn forward_add(&self, x: Tensor<3>, residual: Tensor<3>) -> Tensor<3> {
         match self {
-            Ffn::Mlp { fc1, fc2, act } => fc2.forward(act.forward(fc1.forward(x))),
+            Ffn::Mlp { fc1, fc2, act } => fc2.forward_add(fc1.forward_act(x, *act), residual),
             Ffn::SwiGlu { weights_in, weights_out, hidden } => {
                 let h = weights_in.forward(x);
                 let gate = h.clone().narrow(2, 0, *hidden);
                 let up = h.narrow(2, *hidden, *hidden);
-                weights_out.forward(burn::tensor::activation::silu(gate) * up)
+                weights_out.forward_add(Activation::Silu.forward(gate) * up, residual)
             }
+        }
+    }
+
+    fn with_scale(self, scale: Vec<f32>, device: &Device) -> Self {
+        match self {
+            Ffn::Mlp { fc1, fc2, act } => Ffn::Mlp { fc1, fc2: fc2.with_scale(scale, device), act },
+            Ffn::SwiGlu { weights_in, weights_out, hidden } => Ffn::SwiGlu { weights_in, weights_out: weights_out.with_scale(scale, device), hidden },
         }
     }
 }
@@ -202,11 +208,11 @@ struct Block {
     norm1: LayerNorm,
     /// q, k and v projections fused into one `[D, 3D]` matmul.
     qkv: Linear,
+    /// The output projection, with `layer_scale1` as its output scale.
     proj: Linear,
-    layer_scale1: Param<Tensor<1>>,
     norm2: LayerNorm,
+    /// The feed-forward, with `layer_scale2` on its output layer.
     ffn: Ffn,
-    layer_scale2: Param<Tensor<1>>,
     heads: usize,
 }
 
@@ -234,28 +240,26 @@ impl Block {
                 act: Activation::from_name(&cfg.hidden_act).expect("validated"),
             }
         };
+        let device = w.device().clone();
+        let ls1 = w.host(&format!("{prefix}.layer_scale1.lambda1"), &[d])?;
+        let ls2 = w.host(&format!("{prefix}.layer_scale2.lambda1"), &[d])?;
         Ok(Block {
             norm1: LayerNorm::load(w, &format!("{prefix}.norm1"), d, eps)?,
             qkv: Linear::load_fused(w, &[&q, &k, &v], d, d, cfg.qkv_bias)?,
-            proj: Linear::load(w, &o, d, d, true)?,
-            layer_scale1: Param::from_tensor(w.tensor(&format!("{prefix}.layer_scale1.lambda1"), [d])?),
+            proj: Linear::load(w, &o, d, d, true)?.with_scale(ls1, &device),
             norm2: LayerNorm::load(w, &format!("{prefix}.norm2"), d, eps)?,
-            ffn,
-            layer_scale2: Param::from_tensor(w.tensor(&format!("{prefix}.layer_scale2.lambda1"), [d])?),
+            ffn: ffn.with_scale(ls2, &device),
             heads: cfg.num_attention_heads,
         })
     }
 
+    /// `x + ls1 * attn(norm1(x))`, then `x + ls2 * ffn(norm2(x))`.
     fn forward(&self, x: Tensor<3>) -> Tensor<3> {
-        let [b, n, d] = x.dims();
-        let hd = d / self.heads;
+        let d = x.dims()[2];
         let qkv = self.qkv.forward(self.norm1.forward(x.clone()));
-        let split = |i: usize| qkv.clone().narrow(2, i * d, d).reshape([b, n, self.heads, hd]).swap_dims(1, 2);
-        let a = attention(split(0), split(1), split(2), None, None, AttentionModuleOptions::default());
-        let a = self.proj.forward(a.swap_dims(1, 2).reshape([b, n, d]));
-        let x = x + a * self.layer_scale1.val().unsqueeze::<3>();
-        let f = self.ffn.forward(self.norm2.forward(x.clone()));
-        x + f * self.layer_scale2.val().unsqueeze::<3>()
+        let a = multi_head(Operand::at(&qkv, 0), Operand::at(&qkv, d), Operand::at(&qkv, 2 * d), self.heads, d / self.heads, None);
+        let x = self.proj.forward_add(a, x);
+        self.ffn.forward_add(self.norm2.forward(x.clone()), x)
     }
 }
 

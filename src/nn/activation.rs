@@ -3,6 +3,9 @@
 use burn::tensor::Tensor;
 use burn::tensor::activation;
 
+use crate::nn::cpu;
+use crate::nn::cpu::math::Act;
+
 /// An activation function, by its transformers `ACT2FN` name.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Activation {
@@ -31,8 +34,25 @@ impl Activation {
         })
     }
 
-    /// Applies it element-wise.
+    /// The CPU kernels' form of it.
+    pub fn kernel(self) -> Act {
+        match self {
+            Activation::Gelu => Act::Gelu,
+            Activation::GeluTanh => Act::GeluTanh,
+            Activation::QuickGelu => Act::QuickGelu,
+            Activation::Relu => Act::Relu,
+            Activation::Silu => Act::Silu,
+        }
+    }
+
+    /// Applies it element-wise (in one vectorised, threaded pass on the CPU path).
     pub fn forward<const D: usize>(self, x: Tensor<D>) -> Tensor<D> {
+        if cpu::serves(&x.device()) {
+            let dims = x.dims();
+            let mut v = cpu::View::of(x).data().to_vec();
+            cpu::math::act_slice_par(self.kernel(), &mut v);
+            return cpu::tensor(v, dims);
+        }
         match self {
             Activation::Gelu => activation::gelu(x),
             Activation::GeluTanh => activation::gelu_approximate(x),

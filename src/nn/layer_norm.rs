@@ -4,6 +4,7 @@ use burn::module::{Module, Param};
 use burn::tensor::Tensor;
 
 use crate::checkpoint::Weights;
+use crate::nn::cpu;
 use crate::error::Result;
 
 /// Layer normalisation with learned scale and shift (biased variance, eps inside the root, as PyTorch).
@@ -29,6 +30,15 @@ impl LayerNorm {
 
     /// Normalises the last dimension.
     pub fn forward<const D: usize>(&self, x: Tensor<D>) -> Tensor<D> {
+        if cpu::serves(&x.device()) {
+            let dims = x.dims();
+            let d = dims[D - 1];
+            let (x, w, b) = (cpu::View::of(x), cpu::View::of(self.weight.val()), cpu::View::of(self.bias.val()));
+            let mut out = cpu::output(x.data().len());
+            cpu::norm::layer_norm(x.data(), d, w.data(), b.data(), self.eps as f32, &mut out);
+            // SAFETY: layer_norm writes every element.
+            return cpu::tensor(unsafe { cpu::written(out) }, dims);
+        }
         burn::tensor::module::layer_norm(x, self.weight.val(), Some(self.bias.val()), self.eps)
     }
 }

@@ -1,19 +1,38 @@
-//! `nn.Linear` with PyTorch's `[out, in]` weight layout.
+//! `nn.Linear` with PyTorch's `[out, in]` weight layout, and the fused forms a
+//! transformer block needs (activation; layer scale + residual add).
+//!
+//! On a device the CPU kernels serve ([`cpu::serves`]) the weight is packed
+//! once at load for [`cpu::gemm`] and the burn tensors are not kept (no weight
+//! is held twice); everywhere else it is a burn tensor and the forward is
+//! burn's ops, as before.
+
+use std::sync::Arc;
 
 use burn::module::{Module, Param};
-use burn::tensor::Tensor;
+use burn::tensor::{Device, Tensor};
 
 use crate::checkpoint::{Weights, to_device};
 use crate::error::Result;
+use crate::nn::Activation;
+use crate::nn::cpu;
 
-/// A linear layer `y = x W^T + b`; the weight is kept as `[in, out]` so the
-/// forward pass is a plain matmul on a contiguous operand.
+/// A linear layer `y = scale * act(x W^T + b)` (`act` and `scale` only where the
+/// caller fuses them).
 #[derive(Module, Debug)]
 pub struct Linear {
-    /// `[in, out]`.
-    pub weight: Param<Tensor<2>>,
-    /// `[out]`.
+    /// `[in, out]` on the burn path (`None` when the CPU kernels hold it packed).
+    pub weight: Option<Param<Tensor<2>>>,
+    /// `[out]` on the burn path.
     pub bias: Option<Param<Tensor<1>>>,
+    /// `[out]`, applied to the output (DINOv2's layer scale), on the burn path.
+    pub scale: Option<Param<Tensor<1>>>,
+    /// The packed form the CPU kernels use.
+    #[module(skip)]
+    packed: Option<Arc<cpu::Dense>>,
+    #[module(skip)]
+    d_in: usize,
+    #[module(skip)]
+    d_out: usize,
 }
 
 /// `[out, in]` row-major -> `[in, out]` row-major.
@@ -51,19 +70,89 @@ impl Linear {
     }
 
     /// From host data in PyTorch layout (`weight` `[d_out, d_in]`).
-    pub fn from_pytorch(weight: Vec<f32>, bias: Option<Vec<f32>>, d_in: usize, d_out: usize, device: &burn::tensor::Device) -> Self {
-        let weight = to_device(transpose(&weight, d_out, d_in), [d_in, d_out], device);
+    pub fn from_pytorch(weight: Vec<f32>, bias: Option<Vec<f32>>, d_in: usize, d_out: usize, device: &Device) -> Self {
+        assert_eq!(weight.len(), d_in * d_out, "Linear::from_pytorch: {} values for [{d_out}, {d_in}]", weight.len());
+        if cpu::serves(device) {
+            let packed = cpu::Dense { weight: cpu::gemm::PackedB::from_nk(&weight, d_out, d_in), bias, scale: None };
+            return Linear { weight: None, bias: None, scale: None, packed: Some(Arc::new(packed)), d_in, d_out };
+        }
+        Self::from_in_out(transpose(&weight, d_out, d_in), bias, d_in, d_out, device)
+    }
+
+    /// From host data already in `[d_in, d_out]` layout (e.g. a 2x2 transposed convolution's weight).
+    pub fn from_in_out(weight: Vec<f32>, bias: Option<Vec<f32>>, d_in: usize, d_out: usize, device: &Device) -> Self {
+        assert_eq!(weight.len(), d_in * d_out, "Linear::from_in_out: {} values for [{d_in}, {d_out}]", weight.len());
+        if cpu::serves(device) {
+            let packed = cpu::Dense { weight: cpu::gemm::PackedB::from_kn(&weight, d_in, d_out, d_out), bias, scale: None };
+            return Linear { weight: None, bias: None, scale: None, packed: Some(Arc::new(packed)), d_in, d_out };
+        }
+        let weight = to_device(weight, [d_in, d_out], device);
         let bias = bias.map(|b| Param::from_tensor(to_device(b, [d_out], device)));
-        Linear { weight: Param::from_tensor(weight), bias }
+        Linear { weight: Some(Param::from_tensor(weight)), bias, scale: None, packed: None, d_in, d_out }
+    }
+
+    /// The same layer with its output multiplied per channel by `scale` `[out]`
+    /// (fused into the matmul's epilogue on the CPU path).
+    pub fn with_scale(mut self, scale: Vec<f32>, device: &Device) -> Self {
+        assert_eq!(scale.len(), self.d_out, "Linear::with_scale: {} values for {} outputs", scale.len(), self.d_out);
+        match &mut self.packed {
+            Some(p) => Arc::make_mut(p).scale = Some(scale),
+            None => self.scale = Some(Param::from_tensor(to_device(scale, [self.d_out], device))),
+        }
+        self
     }
 
     /// `[..., in] -> [..., out]`.
     pub fn forward<const D: usize>(&self, x: Tensor<D>) -> Tensor<D> {
-        burn::tensor::module::linear(x, self.weight.val(), self.bias.as_ref().map(|b| b.val()))
+        self.run(x, None, None)
+    }
+
+    /// `act(x W^T + b)`, the activation fused on the CPU path.
+    pub fn forward_act<const D: usize>(&self, x: Tensor<D>, act: Activation) -> Tensor<D> {
+        self.run(x, Some(act), None)
+    }
+
+    /// `residual + x W^T + b` (times the scale, if any, before the add), fused on the CPU path.
+    pub fn forward_add<const D: usize>(&self, x: Tensor<D>, residual: Tensor<D>) -> Tensor<D> {
+        self.run(x, None, Some(residual))
+    }
+
+    fn run<const D: usize>(&self, x: Tensor<D>, act: Option<Activation>, residual: Option<Tensor<D>>) -> Tensor<D> {
+        let mut dims = x.dims();
+        assert_eq!(dims[D - 1], self.d_in, "Linear: input width {} for a layer of {} inputs", dims[D - 1], self.d_in);
+        match &self.packed {
+            Some(p) if cpu::serves(&x.device()) => {
+                let x = cpu::View::of(x);
+                let r = residual.map(cpu::View::of);
+                let out = p.apply(x.data(), act.map(Activation::kernel), r.as_ref().map(cpu::View::data));
+                dims[D - 1] = self.d_out;
+                cpu::tensor(out, dims)
+            }
+            Some(_) => panic!("Linear: weights packed for the CPU kernels, input on {:?}", x.device()),
+            None => {
+                let weight = self.weight.as_ref().expect("burn-path weight").val();
+                let mut y = burn::tensor::module::linear(x, weight, self.bias.as_ref().map(|b| b.val()));
+                if let Some(a) = act {
+                    y = a.forward(y);
+                }
+                if let Some(s) = &self.scale {
+                    y = y * s.val().unsqueeze::<D>();
+                }
+                match residual {
+                    Some(r) => r + y,
+                    None => y,
+                }
+            }
+        }
+    }
+
+    /// Input width.
+    pub fn d_in(&self) -> usize {
+        self.d_in
     }
 
     /// Output width.
     pub fn d_out(&self) -> usize {
-        self.weight.dims()[1]
+        self.d_out
     }
 }

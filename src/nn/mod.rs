@@ -1,6 +1,8 @@
 //! Layers shared by the models: each loads itself from PyTorch-named weights.
 
 pub mod activation;
+pub mod attention;
+pub mod cpu;
 pub mod interpolate;
 pub mod layer_norm;
 pub mod linear;

@@ -3,12 +3,11 @@
 //! Pre-norm layers: `x + attn(ln1(x))`, then `x + mlp(ln2(x))`, multi-head
 //! attention with q/k/v/out biases and scale `head_dim^-0.5`, a two-layer MLP.
 
-use burn::tensor::{Bool, Tensor};
-use burn::tensor::module::attention;
-use burn::tensor::ops::AttentionModuleOptions;
+use burn::tensor::Tensor;
 
 use crate::checkpoint::Weights;
 use crate::error::Result;
+use crate::nn::attention::{AttnMask, Operand, multi_head};
 use crate::nn::{Activation, LayerNorm, Linear};
 
 /// Tensor names inside one layer, under `{prefix}.layers.{i}` (identical on the hub and in memory).
@@ -100,24 +99,21 @@ impl Encoder {
         v
     }
 
-    /// Runs all layers on `x` `[B, N, D]`; `mask` `[B, heads, N, N]` is true where a query may
+    /// Runs all layers on `x` `[B, N, D]`; `mask` `[B, 1, N, N]` is true where a query may
     /// not see a key. As in transformers' default (sdpa) attention, a query that sees no key
     /// gets a zero attention output.
-    pub fn forward(&self, x: Tensor<3>, mask: Option<Tensor<4, Bool>>) -> Tensor<3> {
-        self.layers.iter().fold(x, |x, layer| layer.forward(x, mask.clone(), self.dims))
+    pub fn forward(&self, x: Tensor<3>, mask: Option<&AttnMask>) -> Tensor<3> {
+        self.layers.iter().fold(x, |x, layer| layer.forward(x, mask, self.dims))
     }
 }
 
 impl Layer {
-    fn forward(&self, x: Tensor<3>, mask: Option<Tensor<4, Bool>>, dims: EncoderDims) -> Tensor<3> {
-        let [b, n, d] = x.dims();
-        let heads = dims.heads;
-        let hd = d / heads;
+    fn forward(&self, x: Tensor<3>, mask: Option<&AttnMask>, dims: EncoderDims) -> Tensor<3> {
+        let d = x.dims()[2];
         let qkv = self.qkv.forward(self.layer_norm1.forward(x.clone()));
-        let split = |i: usize| qkv.clone().narrow(2, i * d, d).reshape([b, n, heads, hd]).swap_dims(1, 2);
-        let a = attention(split(0), split(1), split(2), mask, None, AttentionModuleOptions::default());
-        let x = x + self.out_proj.forward(a.swap_dims(1, 2).reshape([b, n, d]));
-        let h = self.fc2.forward(dims.act.forward(self.fc1.forward(self.layer_norm2.forward(x.clone()))));
-        x + h
+        let a = multi_head(Operand::at(&qkv, 0), Operand::at(&qkv, d), Operand::at(&qkv, 2 * d), dims.heads, d / dims.heads, mask);
+        let x = self.out_proj.forward_add(a, x);
+        let h = self.fc1.forward_act(self.layer_norm2.forward(x.clone()), dims.act);
+        self.fc2.forward_add(h, x)
     }
 }

@@ -7,12 +7,13 @@
 //! vocabulary's last id), `text_projection`, and the L2 normalisation
 //! `Owlv2Model` applies before the detector sees the embeddings.
 
-use burn::tensor::{Bool, Device, Int, Tensor, TensorData};
+use burn::tensor::{Device, Int, Tensor, TensorData};
 
 use super::config::Owlv2TextConfig;
 use super::encoder::{Encoder, EncoderDims};
 use crate::checkpoint::{Weights, to_device};
 use crate::error::{Error, Result};
+use crate::nn::attention::AttnMask;
 use crate::nn::{Activation, LayerNorm, Linear};
 
 /// Text-tower tensor names under `owlv2.text_model` (hub = in-memory names), then the projection.
@@ -148,7 +149,6 @@ impl TextTower {
     pub fn encode(&self, text: &TextInput) -> Result<TextEmbeds> {
         self.check(text).map_err(|e| Error::Input(format!("owlv2 text queries: expected {e}")))?;
         let (n, l, d) = (text.rows, text.len, self.cfg.hidden_size);
-        let heads = self.cfg.num_attention_heads;
         let mut emb = Vec::with_capacity(n * l * d);
         for &id in &text.input_ids {
             let id = id as usize;
@@ -163,8 +163,8 @@ impl TextTower {
                 hidden.extend((0..l).map(|j| !(j <= i && mask[j] != 0)));
             }
         }
-        let hidden = Tensor::<4, Bool>::from_data(TensorData::new(hidden, [n, 1, l, l]), &self.device).expand([n, heads, l, l]);
-        let h = self.encoder.forward(x, Some(hidden));
+        let hidden = AttnMask::new(hidden, [n, 1, l, l]);
+        let h = self.encoder.forward(x, Some(&hidden));
         // Pool first (the LayerNorm acts per token, so normalising only the pooled rows is the same).
         let pooled_rows: Vec<i64> = (0..n)
             .map(|r| {

@@ -18,12 +18,13 @@
 use std::collections::HashMap;
 use std::sync::Mutex;
 
-use burn::tensor::module::{attention, conv2d};
-use burn::tensor::ops::{AttentionModuleOptions, ConvOptions};
+use burn::tensor::module::conv2d;
+use burn::tensor::ops::ConvOptions;
 use burn::tensor::{Device, Tensor};
 
 use crate::checkpoint::{Weights, to_device};
 use crate::error::{Error, Result};
+use crate::nn::attention::{Operand, multi_head};
 use crate::nn::{Activation, LayerNorm, Linear};
 
 use super::config::HieraConfig;
@@ -145,23 +146,19 @@ impl MultiScaleAttention {
     fn forward(&self, x: Tensor<4>) -> Tensor<4> {
         let [b, h, w, _] = x.dims();
         let d = self.dim_out;
-        let hd = d / self.heads;
-        let qkv = self.qkv.forward(x);
         // Columns are (3, heads, head_dim), as transformers reshapes them.
-        let q = qkv.clone().narrow(3, 0, d);
-        let k = qkv.clone().narrow(3, d, d);
-        let v = qkv.narrow(3, 2 * d, d);
+        let qkv = self.qkv.forward(x);
         let (q, h2, w2) = match self.query_stride {
             Some(qs) => {
-                let q = pool(q, qs);
+                let q = pool(qkv.clone().narrow(3, 0, d), qs);
                 let [_, h2, w2, _] = q.dims();
-                (q, h2, w2)
+                (Operand::whole(q.reshape([b, h2 * w2, d])), h2, w2)
             }
-            None => (q, h, w),
+            None => (Operand::at(&qkv.clone().reshape([b, h * w, 3 * d]), 0), h, w),
         };
-        let heads = |t: Tensor<4>, n: usize| t.reshape([b, n, self.heads, hd]).swap_dims(1, 2);
-        let a = attention(heads(q, h2 * w2), heads(k, h * w), heads(v, h * w), None, None, AttentionModuleOptions::default());
-        self.proj.forward(a.swap_dims(1, 2).reshape([b, h2, w2, d]))
+        let qkv = qkv.reshape([b, h * w, 3 * d]);
+        let a = multi_head(q, Operand::at(&qkv, d), Operand::at(&qkv, 2 * d), self.heads, d / self.heads, None);
+        self.proj.forward(a.reshape([b, h2, w2, d]))
     }
 }
 
@@ -243,7 +240,7 @@ impl Block {
             self.attn.forward(h)
         };
         let x = residual + out;
-        Ok(x.clone() + self.mlp.forward(self.layer_norm2.forward(x)))
+        Ok(self.mlp.forward_add(self.layer_norm2.forward(x.clone()), x))
     }
 }
 

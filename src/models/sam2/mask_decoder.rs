@@ -18,7 +18,6 @@
 //! | `pred_obj_score_head.*` | 3-layer MLP `C -> C -> 1` |
 //! | `conv_s0.{weight,bias}`, `conv_s1.{weight,bias}` | `[C/8, C, 1, 1]`, `[C/4, C, 1, 1]` (applied by the image encoder) |
 
-use burn::module::Param;
 use burn::tensor::activation::gelu;
 use burn::tensor::{Device, Tensor};
 
@@ -43,11 +42,7 @@ impl UpConv2x2 {
         let weight = w.host(&format!("{prefix}.weight"), &[c_in, c_out, 2, 2])?;
         let bias = w.host(&format!("{prefix}.bias"), &[c_out])?;
         let bias: Vec<f32> = bias.iter().flat_map(|&b| [b; 4]).collect();
-        let device = w.device();
-        let linear = Linear {
-            weight: Param::from_tensor(to_device(weight, [c_in, c_out * 4], device)),
-            bias: Some(Param::from_tensor(to_device(bias, [c_out * 4], device))),
-        };
+        let linear = Linear::from_in_out(weight, Some(bias), c_in, c_out * 4, w.device());
         Ok(UpConv2x2 { linear, c_out })
     }
 

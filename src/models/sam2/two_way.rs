@@ -13,11 +13,10 @@
 
 use burn::tensor::Tensor;
 use burn::tensor::activation;
-use burn::tensor::module::attention;
-use burn::tensor::ops::AttentionModuleOptions;
 
 use crate::checkpoint::Weights;
 use crate::error::Result;
+use crate::nn::attention::{Operand, multi_head};
 use crate::nn::{Activation, LayerNorm, Linear};
 
 use super::config::MaskDecoderConfig;
@@ -66,12 +65,23 @@ impl FeedForward {
 
     /// `[..., d_in] -> [..., d_out]`.
     pub fn forward<const D: usize>(&self, x: Tensor<D>) -> Tensor<D> {
-        let mut h = self.act.forward(self.proj_in.forward(x));
-        for l in &self.layers {
-            h = self.act.forward(l.forward(h));
-        }
-        let h = self.proj_out.forward(h);
+        let h = self.proj_out.forward(self.hidden(x));
         if self.sigmoid_output { activation::sigmoid(h) } else { h }
+    }
+
+    /// `residual + forward(x)` (the add fused into the last layer; no sigmoid output).
+    pub fn forward_add<const D: usize>(&self, x: Tensor<D>, residual: Tensor<D>) -> Tensor<D> {
+        assert!(!self.sigmoid_output, "FeedForward::forward_add on a sigmoid-output MLP");
+        self.proj_out.forward_add(self.hidden(x), residual)
+    }
+
+    /// Every layer but the last, each with its activation.
+    fn hidden<const D: usize>(&self, x: Tensor<D>) -> Tensor<D> {
+        let mut h = self.proj_in.forward_act(x, self.act);
+        for l in &self.layers {
+            h = l.forward_act(h, self.act);
+        }
+        h
     }
 }
 
@@ -118,16 +128,19 @@ impl Attention {
 
     /// `query` `[B, Tq, C]`, `key`/`value` `[B, Tk, C]` -> `[B, Tq, C]`.
     fn forward(&self, query: Tensor<3>, key: Tensor<3>, value: Tensor<3>) -> Tensor<3> {
-        let [b, tq, _] = query.dims();
-        let tk = key.dims()[1];
-        let internal = self.q.d_out();
-        let hd = internal / self.heads;
-        let split = |x: Tensor<3>, t: usize| x.reshape([b, t, self.heads, hd]).swap_dims(1, 2);
-        let q = split(self.q.forward(query), tq);
-        let k = split(self.k.forward(key), tk);
-        let v = split(self.v.forward(value), tk);
-        let a = attention(q, k, v, None, None, AttentionModuleOptions::default());
-        self.o.forward(a.swap_dims(1, 2).reshape([b, tq, internal]))
+        self.o.forward(self.heads_out(query, key, value))
+    }
+
+    /// `residual + forward(query, key, value)`, the add fused into the output projection.
+    fn forward_add(&self, query: Tensor<3>, key: Tensor<3>, value: Tensor<3>, residual: Tensor<3>) -> Tensor<3> {
+        self.o.forward_add(self.heads_out(query, key, value), residual)
+    }
+
+    /// The attention output before `o_proj`, `[B, Tq, internal]`.
+    fn heads_out(&self, query: Tensor<3>, key: Tensor<3>, value: Tensor<3>) -> Tensor<3> {
+        let hd = self.q.d_out() / self.heads;
+        let (q, k, v) = (self.q.forward(query), self.k.forward(key), self.v.forward(value));
+        multi_head(Operand::whole(q), Operand::whole(k), Operand::whole(v), self.heads, hd, None)
     }
 }
 
@@ -187,19 +200,19 @@ impl TwoWayBlock {
             self.self_attn.forward(queries.clone(), queries.clone(), queries)
         } else {
             let q = queries.clone() + query_pe.clone();
-            queries.clone() + self.self_attn.forward(q.clone(), q, queries)
+            self.self_attn.forward_add(q.clone(), q, queries.clone(), queries)
         };
         let queries = self.layer_norm1.forward(queries);
 
         let q = queries.clone() + query_pe.clone();
         let k = keys.clone() + key_pe.clone();
-        let queries = self.layer_norm2.forward(queries + self.cross_attn_token_to_image.forward(q, k, keys.clone()));
+        let queries = self.layer_norm2.forward(self.cross_attn_token_to_image.forward_add(q, k, keys.clone(), queries));
 
-        let queries = self.layer_norm3.forward(queries.clone() + self.mlp.forward(queries));
+        let queries = self.layer_norm3.forward(self.mlp.forward_add(queries.clone(), queries));
 
         let q = queries.clone() + query_pe.clone();
         let k = keys.clone() + key_pe.clone();
-        let keys = self.layer_norm4.forward(keys + self.cross_attn_image_to_token.forward(k, q, queries.clone()));
+        let keys = self.layer_norm4.forward(self.cross_attn_image_to_token.forward_add(k, q, queries.clone(), keys));
         (queries, keys)
     }
 }
@@ -254,7 +267,7 @@ impl TwoWayTransformer {
         }
         let q = queries.clone() + tokens;
         let k = keys.clone() + image_pe;
-        let attn = self.final_attn_token_to_image.forward(q, k, keys.clone());
-        (self.layer_norm_final_attn.forward(queries + attn), keys)
+        let queries = self.final_attn_token_to_image.forward_add(q, k, keys.clone(), queries);
+        (self.layer_norm_final_attn.forward(queries), keys)
     }
 }

@@ -1,0 +1,470 @@
+//! Multi-head scaled dot-product attention that reads q, k and v where they
+//! lie (e.g. side by side in one qkv projection) and writes `[B, Nq, H * hd]`,
+//! the layout the output projection takes.
+//!
+//! Per (batch, head) the keys are packed as GEMM A-panels and the values,
+//! transposed, as A-panels too; per tile of `NR` queries the scores are
+//! computed transposed, `S^T = K Q^T` (`[Nk][NR]`, keys down, queries across),
+//! so that the softmax over keys is a column-wise reduction in whole vectors
+//! and `S^T` itself is already the packed B operand of `O^T = V^T P^T`. The
+//! whole key range of a tile is held at once (an exact two-pass softmax, no
+//! running rescale); the micro-kernel is the GEMM's.
+
+use std::cell::RefCell;
+use std::mem::MaybeUninit;
+
+use rayon::prelude::*;
+
+use super::gemm::{AlignedBuf, KC, Kernel, MR, NR, SendPtr, tile};
+use super::math;
+
+/// Where the heads of one operand lie: element `(b, h, t, d)` is
+/// `data[offset + b * batch_stride + t * token_stride + h * head_stride + d]`.
+#[derive(Clone, Copy, Debug)]
+pub struct Heads<'a> {
+    /// Backing storage.
+    pub data: &'a [f32],
+    /// Index of `(0, 0, 0, 0)`.
+    pub offset: usize,
+    /// Between batch entries.
+    pub batch_stride: usize,
+    /// Between tokens.
+    pub token_stride: usize,
+    /// Between heads.
+    pub head_stride: usize,
+}
+
+impl<'a> Heads<'a> {
+    /// Heads side by side in a `[B, N, width]` tensor, starting at column `col`
+    /// (`col = 0, D, 2D` for q, k, v of a fused `[B, N, 3D]` projection).
+    pub fn packed(data: &'a [f32], tokens: usize, width: usize, col: usize, head_dim: usize) -> Self {
+        Heads { data, offset: col, batch_stride: tokens * width, token_stride: width, head_stride: head_dim }
+    }
+
+    #[inline]
+    fn at(&self, b: usize, h: usize, t: usize) -> usize {
+        self.offset + b * self.batch_stride + t * self.token_stride + h * self.head_stride
+    }
+
+    fn check(&self, name: &str, batch: usize, heads: usize, tokens: usize, hd: usize) {
+        if batch * heads * tokens * hd > 0 {
+            let last = self.at(batch - 1, heads - 1, tokens - 1) + hd;
+            assert!(last <= self.data.len(), "attention: {name} needs {last} values, has {}", self.data.len());
+        }
+    }
+}
+
+/// A boolean mask, `true` where query `i` may not see key `j`: element
+/// `(b, h, i, j)` at `b * batch_stride + h * head_stride + i * query_stride + j`
+/// (a stride of 0 broadcasts).
+#[derive(Clone, Copy, Debug)]
+pub struct Mask<'a> {
+    /// The flags.
+    pub hidden: &'a [bool],
+    /// Between batch entries.
+    pub batch_stride: usize,
+    /// Between heads (0: one mask for all heads).
+    pub head_stride: usize,
+    /// Between queries.
+    pub query_stride: usize,
+}
+
+/// One attention call's shape.
+#[derive(Clone, Copy, Debug)]
+pub struct Shape {
+    /// Batch entries (e.g. windows).
+    pub batch: usize,
+    /// Heads.
+    pub heads: usize,
+    /// Queries per batch entry.
+    pub nq: usize,
+    /// Keys (and values) per batch entry.
+    pub nk: usize,
+    /// Width of a head.
+    pub head_dim: usize,
+}
+
+/// `out[b, i, h * hd + d] = softmax_j(scale * q_i . k_j, masked) v_j[d]`;
+/// `out` is `[batch, nq, heads * head_dim]`. A query that sees no key gets
+/// zeros (as PyTorch's SDPA gives for a fully masked row). Every element of
+/// `out` is written.
+pub fn attention(s: Shape, q: Heads, k: Heads, v: Heads, mask: Option<Mask>, scale: f32, out: &mut [MaybeUninit<f32>]) {
+    attention_with(Kernel::best(), s, q, k, v, mask, scale, out)
+}
+
+/// [`attention`] with a given micro-kernel (tests compare them).
+#[allow(clippy::too_many_arguments)]
+pub fn attention_with(kernel: Kernel, s: Shape, q: Heads, k: Heads, v: Heads, mask: Option<Mask>, scale: f32, out: &mut [MaybeUninit<f32>]) {
+    let Shape { batch, heads, nq, nk, head_dim: hd } = s;
+    let width = heads * hd;
+    assert_eq!(out.len(), batch * nq * width, "attention: out has {} values for [{batch}, {nq}, {width}]", out.len());
+    q.check("q", batch, heads, nq, hd);
+    k.check("k", batch, heads, nk, hd);
+    v.check("v", batch, heads, nk, hd);
+    if let Some(m) = mask
+        && batch * heads * nq * nk > 0
+    {
+        let last = (batch - 1) * m.batch_stride + (heads - 1) * m.head_stride + (nq - 1) * m.query_stride + nk;
+        assert!(last <= m.hidden.len(), "attention: mask needs {last} flags, has {}", m.hidden.len());
+    }
+    if out.is_empty() {
+        return;
+    }
+    if nk == 0 {
+        out.fill(MaybeUninit::new(0.0));
+        return;
+    }
+    let tiles = nq.div_ceil(NR);
+    let units = batch * heads;
+    // Few heads (tests, small batches): cut each head's query tiles into chunks,
+    // each packing that head's keys and values itself.
+    let threads = rayon::current_num_threads();
+    let chunks = if units >= 2 * threads { 1 } else { tiles.min((2 * threads).div_ceil(units)) };
+    let per = tiles.div_ceil(chunks);
+    let op = SendPtr(out.as_mut_ptr().cast());
+    let work = |u: usize| {
+        let (bh, c) = (u / chunks, u % chunks);
+        let (b, h) = (bh / heads, bh % heads);
+        let t0 = c * per;
+        if t0 >= tiles {
+            return;
+        }
+        let t1 = (t0 + per).min(tiles);
+        SCRATCH.with(|sc| head(kernel, s, b, h, t0, t1, &q, &k, &v, mask.as_ref(), scale, op, &mut sc.borrow_mut()));
+    };
+    let total = units * chunks;
+    let flops = (nq * nk * hd * units) as u64 * 4;
+    if total == 1 || threads == 1 || flops < 1 << 20 {
+        (0..total).for_each(work);
+    } else {
+        (0..total).into_par_iter().for_each(work);
+    }
+}
+
+#[derive(Default)]
+struct Scratch {
+    k_panels: AlignedBuf,
+    v_panels: AlignedBuf,
+    q_t: AlignedBuf,
+    s_t: AlignedBuf,
+    o_t: AlignedBuf,
+}
+
+thread_local! {
+    static SCRATCH: RefCell<Scratch> = RefCell::new(Scratch::default());
+}
+
+/// Query tiles `t0..t1` of head `h` of batch entry `b`.
+#[allow(clippy::too_many_arguments)]
+fn head(
+    kernel: Kernel,
+    s: Shape,
+    b: usize,
+    h: usize,
+    t0: usize,
+    t1: usize,
+    q: &Heads,
+    k: &Heads,
+    v: &Heads,
+    mask: Option<&Mask>,
+    scale: f32,
+    out: SendPtr,
+    sc: &mut Scratch,
+) {
+    let Shape { nq, nk, head_dim: hd, heads, .. } = s;
+    let width = heads * hd;
+    let kp = nk.div_ceil(MR);
+    let vp = hd.div_ceil(MR);
+    let nk_pad = kp * MR;
+    // Keys as A panels [hd][MR]: S^T = K . Q^T reduces over the head dimension.
+    sc.k_panels.resize(kp * hd * MR);
+    let kpan = sc.k_panels.as_mut_slice();
+    for p in 0..kp {
+        let dst = &mut kpan[p * hd * MR..][..hd * MR];
+        for i in 0..MR {
+            let key = p * MR + i;
+            if key < nk {
+                let src = &k.data[k.at(b, h, key)..][..hd];
+                for (d, &x) in src.iter().enumerate() {
+                    dst[d * MR + i] = x;
+                }
+            } else {
+                for d in 0..hd {
+                    dst[d * MR + i] = 0.0;
+                }
+            }
+        }
+    }
+    // Values transposed, as A panels [nk][MR]: O^T = V^T . P^T reduces over keys.
+    sc.v_panels.resize(vp * nk * MR);
+    let vpan = sc.v_panels.as_mut_slice();
+    for key in 0..nk {
+        let src = &v.data[v.at(b, h, key)..][..hd];
+        for p in 0..vp {
+            let dst = &mut vpan[(p * nk + key) * MR..][..MR];
+            let w = MR.min(hd - p * MR);
+            dst[..w].copy_from_slice(&src[p * MR..][..w]);
+            dst[w..].fill(0.0);
+        }
+    }
+    sc.q_t.resize(hd * NR);
+    sc.s_t.resize(nk_pad * NR);
+    sc.o_t.resize(vp * MR * NR);
+    let mut sums = [0.0f32; NR];
+    for t in t0..t1 {
+        let q0 = t * NR;
+        let nt = NR.min(nq - q0);
+        // Q^T tile [hd][NR], scaled, zero columns past the last query.
+        let qt = sc.q_t.as_mut_slice();
+        for j in 0..NR {
+            if j < nt {
+                let src = &q.data[q.at(b, h, q0 + j)..][..hd];
+                for (d, &x) in src.iter().enumerate() {
+                    qt[d * NR + j] = x * scale;
+                }
+            } else {
+                for d in 0..hd {
+                    qt[d * NR + j] = 0.0;
+                }
+            }
+        }
+        let st = sc.s_t.as_mut_slice();
+        for p in 0..kp {
+            // SAFETY: panel p holds hd * MR floats, the Q^T tile hd * NR; rows p*MR.. of S^T are in the buffer.
+            unsafe { tile(kernel, hd, kpan[p * hd * MR..].as_ptr(), qt.as_ptr(), st[p * MR * NR..].as_mut_ptr(), NR, MR, NR, false) };
+        }
+        if let Some(m) = mask {
+            for j in 0..nt {
+                let base = b * m.batch_stride + h * m.head_stride + (q0 + j) * m.query_stride;
+                for (key, &hidden) in m.hidden[base..][..nk].iter().enumerate() {
+                    if hidden {
+                        st[key * NR + j] = f32::NEG_INFINITY;
+                    }
+                }
+            }
+        }
+        softmax_columns(&mut st[..nk * NR], &mut sums);
+        let ot = sc.o_t.as_mut_slice();
+        for k0 in (0..nk).step_by(KC) {
+            let kc = KC.min(nk - k0);
+            for p in 0..vp {
+                // SAFETY: panel p has nk * MR floats (kc from k0), S^T nk * NR (kc rows from k0); O^T has vp * MR rows.
+                unsafe {
+                    tile(kernel, kc, vpan[(p * nk + k0) * MR..].as_ptr(), st[k0 * NR..].as_ptr(), ot[p * MR * NR..].as_mut_ptr(), NR, MR, NR, k0 > 0)
+                };
+            }
+        }
+        for j in 0..nt {
+            let inv = if sums[j] > 0.0 { 1.0 / sums[j] } else { 0.0 };
+            // SAFETY: row (b, q0 + j) of out, columns h*hd..(h+1)*hd: inside out, and only this task writes them.
+            let dst = unsafe { std::slice::from_raw_parts_mut(out.0.add((b * nq + q0 + j) * width + h * hd), hd) };
+            for (d, o) in dst.iter_mut().enumerate() {
+                *o = ot[d * NR + j] * inv;
+            }
+        }
+    }
+}
+
+/// Column-wise `exp(x - max)` in place over rows of `NR`, with the column sums.
+/// A column of `-inf` (nothing visible) becomes zeros with sum 0.
+fn softmax_columns(st: &mut [f32], sums: &mut [f32; NR]) {
+    #[cfg(target_arch = "x86_64")]
+    if super::avx512() {
+        // SAFETY: the CPU has AVX-512F.
+        unsafe { avx512::softmax_columns(st, sums) };
+        return;
+    }
+    let mut max = [f32::NEG_INFINITY; NR];
+    for row in st.chunks_exact(NR) {
+        for (m, &x) in max.iter_mut().zip(row) {
+            *m = m.max(x);
+        }
+    }
+    for m in &mut max {
+        if *m == f32::NEG_INFINITY {
+            *m = 0.0;
+        }
+    }
+    sums.fill(0.0);
+    for row in st.chunks_exact_mut(NR) {
+        for ((x, m), s) in row.iter_mut().zip(&max).zip(sums.iter_mut()) {
+            *x = math::exp(*x - m);
+            *s += *x;
+        }
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+mod avx512 {
+    use std::arch::x86_64::*;
+
+    use super::super::math::avx512 as vm;
+    use super::NR;
+
+    /// # Safety
+    /// The CPU must have AVX-512F; `st` holds whole rows of `NR` (= 32) values.
+    #[target_feature(enable = "avx512f")]
+    pub unsafe fn softmax_columns(st: &mut [f32], sums: &mut [f32; NR]) {
+        const { assert!(NR == 32) };
+        let rows = st.len() / NR;
+        let p = st.as_mut_ptr();
+        // SAFETY: rows * NR floats from p; sums holds NR.
+        unsafe {
+            let mut m0 = _mm512_set1_ps(f32::NEG_INFINITY);
+            let mut m1 = m0;
+            for r in 0..rows {
+                m0 = _mm512_max_ps(m0, _mm512_loadu_ps(p.add(r * NR)));
+                m1 = _mm512_max_ps(m1, _mm512_loadu_ps(p.add(r * NR + 16)));
+            }
+            let ninf = _mm512_set1_ps(f32::NEG_INFINITY);
+            m0 = _mm512_mask_mov_ps(m0, _mm512_cmp_ps_mask::<_CMP_EQ_OQ>(m0, ninf), _mm512_setzero_ps());
+            m1 = _mm512_mask_mov_ps(m1, _mm512_cmp_ps_mask::<_CMP_EQ_OQ>(m1, ninf), _mm512_setzero_ps());
+            let mut s0 = _mm512_setzero_ps();
+            let mut s1 = _mm512_setzero_ps();
+            for r in 0..rows {
+                let e0 = vm::exp(_mm512_sub_ps(_mm512_loadu_ps(p.add(r * NR)), m0));
+                let e1 = vm::exp(_mm512_sub_ps(_mm512_loadu_ps(p.add(r * NR + 16)), m1));
+                _mm512_storeu_ps(p.add(r * NR), e0);
+                _mm512_storeu_ps(p.add(r * NR + 16), e1);
+                s0 = _mm512_add_ps(s0, e0);
+                s1 = _mm512_add_ps(s1, e1);
+            }
+            _mm512_storeu_ps(sums.as_mut_ptr(), s0);
+            _mm512_storeu_ps(sums.as_mut_ptr().add(16), s1);
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn rand(n: usize, seed: u64) -> Vec<f32> {
+        let mut s = seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) | 1;
+        (0..n)
+            .map(|_| {
+                s ^= s << 13;
+                s ^= s >> 7;
+                s ^= s << 17;
+                ((s >> 40) as f32 / (1u64 << 24) as f32) * 2.0 - 1.0
+            })
+            .collect()
+    }
+
+    /// f64 softmax attention on separate [B, H, N, hd] tensors.
+    fn reference(s: Shape, q: &[f32], k: &[f32], v: &[f32], mask: Option<&dyn Fn(usize, usize, usize, usize) -> bool>, scale: f32) -> Vec<f32> {
+        let Shape { batch, heads, nq, nk, head_dim: hd } = s;
+        let mut out = vec![0.0f32; batch * nq * heads * hd];
+        for b in 0..batch {
+            for h in 0..heads {
+                for i in 0..nq {
+                    let qi = &q[((b * heads + h) * nq + i) * hd..][..hd];
+                    let scores: Vec<Option<f64>> = (0..nk)
+                        .map(|j| {
+                            if mask.is_some_and(|m| m(b, h, i, j)) {
+                                return None;
+                            }
+                            let kj = &k[((b * heads + h) * nk + j) * hd..][..hd];
+                            Some(qi.iter().zip(kj).map(|(&a, &c)| a as f64 * c as f64).sum::<f64>() * scale as f64)
+                        })
+                        .collect();
+                    let max = scores.iter().flatten().cloned().fold(f64::NEG_INFINITY, f64::max);
+                    if max == f64::NEG_INFINITY {
+                        continue;
+                    }
+                    let e: Vec<f64> = scores.iter().map(|s| s.map_or(0.0, |s| (s - max).exp())).collect();
+                    let sum: f64 = e.iter().sum();
+                    for d in 0..hd {
+                        let o: f64 = (0..nk).map(|j| e[j] * v[((b * heads + h) * nk + j) * hd + d] as f64).sum();
+                        out[(b * nq + i) * heads * hd + h * hd + d] = (o / sum) as f32;
+                    }
+                }
+            }
+        }
+        out
+    }
+
+    fn bhnd(t: &[f32], s: Shape, n: usize) -> Heads<'_> {
+        Heads { data: t, offset: 0, batch_stride: s.heads * n * s.head_dim, token_stride: s.head_dim, head_stride: n * s.head_dim }
+    }
+
+    fn init(v: Vec<MaybeUninit<f32>>) -> Vec<f32> {
+        // SAFETY: the tests fill the buffers with NaN before the kernel writes them.
+        v.into_iter().map(|x| unsafe { x.assume_init() }).collect()
+    }
+
+    fn kernels() -> Vec<Kernel> {
+        let mut v = vec![Kernel::Portable];
+        if Kernel::best() != Kernel::Portable {
+            v.push(Kernel::best());
+        }
+        v
+    }
+
+    fn close(got: &[f32], want: &[f32], what: &str) {
+        for (i, (g, w)) in got.iter().zip(want).enumerate() {
+            assert!((g - w).abs() <= 2e-5 * w.abs().max(1.0), "{what}: out[{i}] = {g}, want {w}");
+        }
+    }
+
+    #[test]
+    fn odd_shapes_match_a_reference() {
+        for kernel in kernels() {
+            for &(batch, heads, nq, nk, hd) in &[(1, 1, 1, 1, 1), (1, 1, 33, 17, 5), (2, 3, 31, 300, 16), (1, 2, 65, 64, 72), (3, 1, 7, 15, 64), (1, 1, 40, 600, 33)] {
+                let s = Shape { batch, heads, nq, nk, head_dim: hd };
+                let q = rand(batch * heads * nq * hd, 1);
+                let k = rand(batch * heads * nk * hd, 2).iter().map(|x| x * 3.0).collect::<Vec<_>>();
+                let v = rand(batch * heads * nk * hd, 3);
+                let scale = 1.0 / (hd as f32).sqrt();
+                let mut out = vec![MaybeUninit::new(f32::NAN); batch * nq * heads * hd];
+                attention_with(kernel, s, bhnd(&q, s, nq), bhnd(&k, s, nk), bhnd(&v, s, nk), None, scale, &mut out);
+                let out = init(out);
+                close(&out, &reference(s, &q, &k, &v, None, scale), &format!("{kernel:?} {s:?}"));
+            }
+        }
+    }
+
+    #[test]
+    fn fused_qkv_layout_and_masks() {
+        // q, k, v side by side in [B, N, 3D], a causal mask plus hidden padding keys, one row fully hidden.
+        let (batch, heads, n, hd) = (2, 4, 37, 16);
+        let s = Shape { batch, heads, nq: n, nk: n, head_dim: hd };
+        let d = heads * hd;
+        let qkv = rand(batch * n * 3 * d, 7);
+        let split = |c: usize| {
+            let mut t = vec![0.0; batch * heads * n * hd];
+            for b in 0..batch {
+                for i in 0..n {
+                    for h in 0..heads {
+                        for e in 0..hd {
+                            t[((b * heads + h) * n + i) * hd + e] = qkv[(b * n + i) * 3 * d + c * d + h * hd + e];
+                        }
+                    }
+                }
+            }
+            t
+        };
+        let (q, k, v) = (split(0), split(1), split(2));
+        let hidden = |b: usize, _h: usize, i: usize, j: usize| j > i || (b == 1 && j >= 30) || (b == 0 && i == 5);
+        let mut flags = vec![false; batch * n * n];
+        for b in 0..batch {
+            for i in 0..n {
+                for j in 0..n {
+                    flags[(b * n + i) * n + j] = hidden(b, 0, i, j);
+                }
+            }
+        }
+        let mask = Mask { hidden: &flags, batch_stride: n * n, head_stride: 0, query_stride: n };
+        let scale = 0.25;
+        let want = reference(s, &q, &k, &v, Some(&hidden), scale);
+        for kernel in kernels() {
+            let mut out = vec![MaybeUninit::new(f32::NAN); batch * n * d];
+            let h = |c| Heads::packed(&qkv, n, 3 * d, c * d, hd);
+            attention_with(kernel, s, h(0), h(1), h(2), Some(mask), scale, &mut out);
+            let out = init(out);
+            close(&out, &want, &format!("{kernel:?} masked"));
+            // The fully hidden query row is zeros.
+            assert!(out[5 * d..6 * d].iter().all(|&x| x == 0.0));
+        }
+    }
+}

@@ -1,0 +1,629 @@
+//! Single-precision GEMM `C = A B` with a fused epilogue, for weights packed once.
+//!
+//! The structure is BLIS's: B (the weights) is stored as column panels `NR`
+//! wide, each `[K][NR]` contiguous; A (the activations) is packed per call into
+//! row panels `MR` high, `[KC][MR]` per panel; a register-tiled micro-kernel
+//! computes one `MR x NR` tile of C over a `KC` slice of the reduction. The
+//! last slice's store applies the epilogue while the tile is in registers:
+//! `out = residual + scale * act(acc + bias)`, which is how a transformer block's
+//! bias, GELU, layer scale and residual add cost no extra pass over memory.
+//!
+//! Micro-kernels: AVX-512F (chosen at run time) and a portable one in plain
+//! Rust that the compiler vectorises for whatever the target has. Both see the
+//! same packed layouts, so packing is shared.
+
+use std::cell::RefCell;
+use std::mem::MaybeUninit;
+
+use rayon::prelude::*;
+
+pub use super::buf::AlignedBuf;
+use super::math::{self, Act};
+
+/// Rows of a micro-tile.
+pub const MR: usize = 14;
+/// Columns of a micro-tile (two 16-lane vectors).
+pub const NR: usize = 32;
+/// Reduction slice per micro-kernel call: an `NR`-wide B slice of `KC` rows is
+/// 32 KiB, so it stays in a 48 KiB L1 while A panels stream past it from L2.
+pub const KC: usize = 512;
+/// Rows of A packed at once (an `MC x KC` block, 0.5 MiB, stays in L2).
+pub const MC: usize = 504;
+
+/// The B operand `[K, N]` in `NR`-wide column panels, each `[K][NR]`
+/// contiguous, the last one zero-padded.
+#[derive(Clone, Debug)]
+pub struct PackedB {
+    k: usize,
+    n: usize,
+    data: AlignedBuf,
+}
+
+impl PackedB {
+    /// Packs `b` `[k, n]` row-major (row stride `ldb`).
+    pub fn from_kn(b: &[f32], k: usize, n: usize, ldb: usize) -> Self {
+        assert!(k == 0 || b.len() >= (k - 1) * ldb + n, "PackedB::from_kn: {} values for [{k}, {n}] with stride {ldb}", b.len());
+        let panels = n.div_ceil(NR);
+        let mut data = AlignedBuf::zeros(panels * k * NR);
+        let d = data.as_mut_slice();
+        for p in 0..panels {
+            let c0 = p * NR;
+            let w = NR.min(n - c0);
+            for kk in 0..k {
+                d[(p * k + kk) * NR..][..w].copy_from_slice(&b[kk * ldb + c0..][..w]);
+            }
+        }
+        PackedB { k, n, data }
+    }
+
+    /// Packs the transpose of `w` `[n, k]` row-major: PyTorch's `nn.Linear` weight
+    /// `[out, in]`, so that `x W^T` is `A B` with this B.
+    pub fn from_nk(w: &[f32], n: usize, k: usize) -> Self {
+        assert_eq!(w.len(), n * k, "PackedB::from_nk: {} values for [{n}, {k}]", w.len());
+        let panels = n.div_ceil(NR);
+        let mut data = AlignedBuf::zeros(panels * k * NR);
+        let d = data.as_mut_slice();
+        // Blocks of 64 reduction rows keep the NR source rows' reads in cache.
+        for p in 0..panels {
+            let c0 = p * NR;
+            let w_cols = NR.min(n - c0);
+            for k0 in (0..k).step_by(64) {
+                let k1 = (k0 + 64).min(k);
+                for j in 0..w_cols {
+                    let src = &w[(c0 + j) * k..][..k];
+                    for kk in k0..k1 {
+                        d[(p * k + kk) * NR + j] = src[kk];
+                    }
+                }
+            }
+        }
+        PackedB { k, n, data }
+    }
+
+    /// Reduction length.
+    pub fn k(&self) -> usize {
+        self.k
+    }
+
+    /// Columns.
+    pub fn n(&self) -> usize {
+        self.n
+    }
+
+    /// Bytes held.
+    pub fn bytes(&self) -> usize {
+        self.data.bytes()
+    }
+
+    /// Panel `p` from reduction row `k0` on.
+    fn panel(&self, p: usize, k0: usize) -> *const f32 {
+        self.data.as_slice()[(p * self.k + k0) * NR..].as_ptr()
+    }
+}
+
+/// What the last reduction slice does to a tile before storing it:
+/// `out = residual + scale * act(acc + bias)`, each part optional.
+#[derive(Clone, Copy, Debug, Default)]
+pub struct Epilogue<'a> {
+    /// Per column, `[n]`.
+    pub bias: Option<&'a [f32]>,
+    /// Applied after the bias.
+    pub act: Option<Act>,
+    /// Per column, `[n]`, after the activation (DINOv2's layer scale).
+    pub scale: Option<&'a [f32]>,
+    /// `[m, n]` with the given row stride, added last.
+    pub residual: Option<(&'a [f32], usize)>,
+}
+
+impl<'a> Epilogue<'a> {
+    /// Just a bias (or none).
+    pub fn bias(bias: Option<&'a [f32]>) -> Self {
+        Epilogue { bias, ..Default::default() }
+    }
+
+    fn check(&self, m: usize, n: usize) {
+        if let Some(b) = self.bias {
+            assert!(b.len() >= n, "epilogue bias: {} values for {n} columns", b.len());
+        }
+        if let Some(s) = self.scale {
+            assert!(s.len() >= n, "epilogue scale: {} values for {n} columns", s.len());
+        }
+        if let Some((r, ld)) = self.residual {
+            assert!(m == 0 || r.len() >= (m - 1) * ld + n, "epilogue residual: {} values for [{m}, {n}] with stride {ld}", r.len());
+        }
+    }
+}
+
+/// Where a micro-kernel stores its tile.
+struct TileOut<'e> {
+    c: *mut f32,
+    ldc: usize,
+    rows: usize,
+    cols: usize,
+    /// Add the tile to what C holds (every reduction slice but the first).
+    accumulate: bool,
+    /// On the last slice: the epilogue and the tile's position in C.
+    epilogue: Option<(&'e Epilogue<'e>, usize, usize)>,
+}
+
+/// The scalar epilogue of one element at `(row, col)` of C.
+#[inline]
+fn epilogue_scalar(e: &Epilogue, row: usize, col: usize, mut x: f32) -> f32 {
+    if let Some(b) = e.bias {
+        x += b[col];
+    }
+    if let Some(a) = e.act {
+        x = math::act(a, x);
+    }
+    if let Some(s) = e.scale {
+        x *= s[col];
+    }
+    if let Some((r, ld)) = e.residual {
+        x += r[row * ld + col];
+    }
+    x
+}
+
+/// Packs rows `r0..r0 + rows` and reduction columns `k0..k0 + kc` of `a`
+/// (row stride `lda`) into `MR`-row panels `[kc][MR]`, zero-padding the last.
+fn pack_a(a: &[f32], lda: usize, r0: usize, rows: usize, k0: usize, kc: usize, out: &mut [f32]) {
+    let panels = rows.div_ceil(MR);
+    for p in 0..panels {
+        let dst = &mut out[p * kc * MR..][..kc * MR];
+        let h = MR.min(rows - p * MR);
+        for i in 0..h {
+            let src = &a[(r0 + p * MR + i) * lda + k0..][..kc];
+            for (kk, &v) in src.iter().enumerate() {
+                dst[kk * MR + i] = v;
+            }
+        }
+        if h < MR {
+            for kk in 0..kc {
+                dst[kk * MR + h..kk * MR + MR].fill(0.0);
+            }
+        }
+    }
+}
+
+/// The portable micro-kernel: an `MR x NR` tile of `A_panel . B_panel`.
+///
+/// # Safety
+/// `a` holds `kc * MR` floats, `b` `kc * NR`; `t` describes a valid region of C.
+unsafe fn kernel_portable(kc: usize, a: *const f32, b: *const f32, t: &TileOut) {
+    let mut acc = [[0.0f32; NR]; MR];
+    for p in 0..kc {
+        // SAFETY: p < kc, within the panels.
+        let (ap, bp) = unsafe { (std::slice::from_raw_parts(a.add(p * MR), MR), std::slice::from_raw_parts(b.add(p * NR), NR)) };
+        for i in 0..MR {
+            let av = ap[i];
+            for j in 0..NR {
+                acc[i][j] = av.mul_add(bp[j], acc[i][j]);
+            }
+        }
+    }
+    for (i, row) in acc.iter().enumerate().take(t.rows) {
+        for (j, &v) in row.iter().enumerate().take(t.cols) {
+            // SAFETY: (i, j) lies in the tile's valid region.
+            let c = unsafe { t.c.add(i * t.ldc + j) };
+            let mut x = v;
+            if t.accumulate {
+                // SAFETY: as above.
+                x += unsafe { *c };
+            }
+            if let Some((e, r0, c0)) = t.epilogue {
+                x = epilogue_scalar(e, r0 + i, c0 + j, x);
+            }
+            // SAFETY: as above.
+            unsafe { *c = x };
+        }
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+mod avx512 {
+    use super::super::math::avx512 as vm;
+    use super::*;
+    use std::arch::x86_64::*;
+
+    fn pf_dist() -> usize {
+        static D: std::sync::OnceLock<usize> = std::sync::OnceLock::new();
+        *D.get_or_init(|| std::env::var("LM_PF").ok().and_then(|v| v.parse().ok()).unwrap_or(8))
+    }
+    const PREFETCH_C: bool = true;
+    const PREFETCH_B: bool = true;
+
+    /// The AVX-512 micro-kernel: 14 x 32 accumulators (28 of the 32 zmm registers).
+    ///
+    /// # Safety
+    /// As [`kernel_portable`]; the CPU must have AVX-512F.
+    #[target_feature(enable = "avx512f")]
+    pub unsafe fn kernel(kc: usize, a: *const f32, b: *const f32, t: &TileOut) {
+        let mut acc = [[_mm512_setzero_ps(); 2]; MR];
+        let pf_dist = pf_dist();
+        // SAFETY: every load is inside the packed panels (p < kc).
+        unsafe {
+            if PREFETCH_C {
+                for i in 0..t.rows {
+                    _mm_prefetch::<_MM_HINT_T1>(t.c.add(i * t.ldc).cast());
+                    _mm_prefetch::<_MM_HINT_T1>(t.c.add(i * t.ldc + 16).cast());
+                }
+            }
+            for p in 0..kc {
+                let bp = b.add(p * NR);
+                if PREFETCH_B {
+                    _mm_prefetch::<_MM_HINT_T0>(bp.add(pf_dist * NR).cast());
+                    _mm_prefetch::<_MM_HINT_T0>(bp.add(pf_dist * NR + 16).cast());
+                    _mm_prefetch::<_MM_HINT_T0>(a.add((p + pf_dist) * MR).cast());
+                }
+                let b0 = _mm512_load_ps(bp);
+                let b1 = _mm512_load_ps(bp.add(16));
+                let ap = a.add(p * MR);
+                for (i, row) in acc.iter_mut().enumerate() {
+                    let av = _mm512_set1_ps(*ap.add(i));
+                    row[0] = _mm512_fmadd_ps(av, b0, row[0]);
+                    row[1] = _mm512_fmadd_ps(av, b1, row[1]);
+                }
+            }
+            store(&acc, t);
+        }
+    }
+
+    #[inline]
+    #[target_feature(enable = "avx512f")]
+    unsafe fn store(acc: &[[__m512; 2]; MR], t: &TileOut) {
+        let lanes = |from: usize| match t.cols.saturating_sub(from) {
+            n if n >= 16 => 0xFFFF,
+            n => vm::tail_mask(n),
+        };
+        let masks = [lanes(0), lanes(16)];
+        for (i, row) in acc.iter().enumerate().take(t.rows) {
+            for v in 0..2 {
+                let m = masks[v];
+                if m == 0 {
+                    continue;
+                }
+                // SAFETY: masked accesses stay inside the tile's valid columns, rows < t.rows.
+                unsafe {
+                    let c = t.c.add(i * t.ldc + 16 * v);
+                    let mut x = row[v];
+                    if t.accumulate {
+                        x = _mm512_add_ps(x, _mm512_maskz_loadu_ps(m, c));
+                    }
+                    if let Some((e, r0, c0)) = t.epilogue {
+                        let col = c0 + 16 * v;
+                        if let Some(b) = e.bias {
+                            x = _mm512_add_ps(x, _mm512_maskz_loadu_ps(m, b.as_ptr().add(col)));
+                        }
+                        if let Some(a) = e.act {
+                            x = vm::act(a, x);
+                        }
+                        if let Some(s) = e.scale {
+                            x = _mm512_mul_ps(x, _mm512_maskz_loadu_ps(m, s.as_ptr().add(col)));
+                        }
+                        if let Some((r, ld)) = e.residual {
+                            x = _mm512_add_ps(x, _mm512_maskz_loadu_ps(m, r.as_ptr().add((r0 + i) * ld + col)));
+                        }
+                    }
+                    _mm512_mask_storeu_ps(c, m, x);
+                }
+            }
+        }
+    }
+}
+
+/// Which micro-kernel runs.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Kernel {
+    /// Plain Rust, any CPU.
+    Portable,
+    /// AVX-512F.
+    #[cfg(target_arch = "x86_64")]
+    Avx512,
+}
+
+impl Kernel {
+    /// The fastest one this CPU runs.
+    pub fn best() -> Self {
+        #[cfg(target_arch = "x86_64")]
+        if super::avx512() {
+            return Kernel::Avx512;
+        }
+        Kernel::Portable
+    }
+
+    /// # Safety
+    /// As [`kernel_portable`]; `self` must be supported by this CPU.
+    #[inline]
+    unsafe fn run(self, kc: usize, a: *const f32, b: *const f32, t: &TileOut) {
+        // SAFETY: forwarded.
+        unsafe {
+            match self {
+                Kernel::Portable => kernel_portable(kc, a, b, t),
+                #[cfg(target_arch = "x86_64")]
+                Kernel::Avx512 => avx512::kernel(kc, a, b, t),
+            }
+        }
+    }
+}
+
+/// One micro-tile `c (+)= a_panel . b_panel` over a reduction of `kc`, without
+/// epilogue: the inner products of [`super::attention`].
+///
+/// # Safety
+/// `a` holds `kc * MR` floats and `b` `kc * NR` (64-byte aligned); `c` has
+/// `rows <= MR` rows of `cols <= NR` writable floats with row stride `ldc`;
+/// `kernel` runs on this CPU.
+#[allow(clippy::too_many_arguments)]
+pub unsafe fn tile(kernel: Kernel, kc: usize, a: *const f32, b: *const f32, c: *mut f32, ldc: usize, rows: usize, cols: usize, accumulate: bool) {
+    let t = TileOut { c, ldc, rows, cols, accumulate, epilogue: None };
+    // SAFETY: forwarded to the caller.
+    unsafe { kernel.run(kc, a, b, &t) }
+}
+
+/// A raw pointer that may cross threads: tasks write disjoint parts of C.
+#[derive(Clone, Copy)]
+pub(crate) struct SendPtr(pub(crate) *mut f32);
+// SAFETY: only used for disjoint writes, joined before the borrow ends.
+unsafe impl Send for SendPtr {}
+// SAFETY: as above.
+unsafe impl Sync for SendPtr {}
+
+thread_local! {
+    static PACK_A: RefCell<AlignedBuf> = RefCell::new(AlignedBuf::default());
+}
+
+/// `c[m, n] = epilogue(a[m, k] . b)` where `a` has row stride `lda` and `c` row
+/// stride `ldc`, on the rayon pool, with the best micro-kernel of this CPU.
+pub fn gemm(a: &[f32], lda: usize, m: usize, b: &PackedB, c: &mut [f32], ldc: usize, e: &Epilogue) {
+    gemm_raw(Kernel::best(), a, lda, m, b, c.as_mut_ptr(), c.len(), ldc, e)
+}
+
+/// [`gemm`] into fresh memory: every element of `c` (`[m, n]`, no row gaps) is written.
+pub fn gemm_into(a: &[f32], lda: usize, m: usize, b: &PackedB, c: &mut [MaybeUninit<f32>], ldc: usize, e: &Epilogue) {
+    assert!(ldc == b.n && c.len() == m * b.n, "gemm_into: C must be exactly [{m}, {}], found {} values, stride {ldc}", b.n, c.len());
+    gemm_raw(Kernel::best(), a, lda, m, b, c.as_mut_ptr().cast(), c.len(), ldc, e)
+}
+
+/// [`gemm`] with a given micro-kernel (tests compare them).
+#[allow(clippy::too_many_arguments)]
+pub fn gemm_with(kernel: Kernel, a: &[f32], lda: usize, m: usize, b: &PackedB, c: &mut [f32], ldc: usize, e: &Epilogue) {
+    gemm_raw(kernel, a, lda, m, b, c.as_mut_ptr(), c.len(), ldc, e)
+}
+
+/// The driver: C is written, never read before its first write (so it may be uninitialised).
+#[allow(clippy::too_many_arguments)]
+fn gemm_raw(kernel: Kernel, a: &[f32], lda: usize, m: usize, b: &PackedB, c: *mut f32, c_len: usize, ldc: usize, e: &Epilogue) {
+    let (k, n) = (b.k, b.n);
+    if m == 0 || n == 0 {
+        return;
+    }
+    assert!(lda >= k && ldc >= n, "gemm: strides lda {lda} < k {k} or ldc {ldc} < n {n}");
+    assert!(k == 0 || a.len() >= (m - 1) * lda + k, "gemm: A has {} values for [{m}, {k}] with stride {lda}", a.len());
+    assert!(c_len >= (m - 1) * ldc + n, "gemm: C has {c_len} values for [{m}, {n}] with stride {ldc}");
+    e.check(m, n);
+    if k == 0 {
+        for i in 0..m {
+            for j in 0..n {
+                // SAFETY: (i, j) is inside C (checked above).
+                unsafe { *c.add(i * ldc + j) = epilogue_scalar(e, i, j, 0.0) };
+            }
+        }
+        return;
+    }
+    let (row_chunks, col_chunks) = split(m, n, k);
+    let rows_per = m.div_ceil(row_chunks).div_ceil(MR) * MR;
+    let panels = n.div_ceil(NR);
+    let panels_per = panels.div_ceil(col_chunks);
+    let cp = SendPtr(c);
+    let task = |t: usize| {
+        let (ri, ci) = (t / col_chunks, t % col_chunks);
+        let r0 = ri * rows_per;
+        let p0 = ci * panels_per;
+        if r0 >= m || p0 >= panels {
+            return;
+        }
+        let rows = rows_per.min(m - r0);
+        let p1 = (p0 + panels_per).min(panels);
+        let t0 = std::time::Instant::now();
+        PACK_A.with(|buf| {
+            let mut buf = buf.borrow_mut();
+            block(kernel, a, lda, r0, rows, b, p0, p1, cp, ldc, e, &mut buf);
+        });
+        if std::env::var("LM_TRACE").is_ok() {
+            eprintln!("task {t} on {:?}: rows {r0}+{rows} panels {p0}..{p1}: {:.2} ms", rayon::current_thread_index(), t0.elapsed().as_secs_f64() * 1e3);
+        }
+    };
+    let tasks = row_chunks * col_chunks;
+    if tasks == 1 {
+        task(0);
+    } else {
+        (0..tasks).into_par_iter().for_each(task);
+    }
+}
+
+fn tune() -> (usize, usize, usize) {
+    let g = |n: &str, d: usize| std::env::var(n).ok().and_then(|v| v.parse().ok()).unwrap_or(d);
+    (g("LM_MC", MC), g("LM_KC", KC), g("LM_NC", 1 << 20))
+}
+
+/// How to cut the work into `row_chunks x col_chunks` tasks for the pool.
+fn split(m: usize, n: usize, k: usize) -> (usize, usize) {
+    let threads = rayon::current_num_threads();
+    // Below ~1 MFLOP a second thread costs more than it saves.
+    if threads == 1 || m * n * k < 1 << 19 {
+        return (1, 1);
+    }
+    let row_panels = m.div_ceil(MR);
+    if let Ok(v) = std::env::var("LM_SPLIT") {
+        let mut it = v.split(',').map(|x| x.parse::<usize>().unwrap());
+        let (rr, cc) = (it.next().unwrap(), it.next().unwrap());
+        return (m.div_ceil(rr).max(1), cc.min(n.div_ceil(NR)));
+    }
+    if row_panels >= 2 * threads {
+        // Row blocks of at most MC rows, a multiple of the thread count so they share out evenly.
+        let blocks = m.div_ceil(threads * MC) * threads;
+        (blocks.min(row_panels), 1)
+    } else {
+        (1, threads.min(n.div_ceil(NR)))
+    }
+}
+
+/// One task: rows `r0..r0 + rows` of C, column panels `p0..p1`.
+#[allow(clippy::too_many_arguments)]
+fn block(
+    kernel: Kernel,
+    a: &[f32],
+    lda: usize,
+    r0: usize,
+    rows: usize,
+    b: &PackedB,
+    p0: usize,
+    p1: usize,
+    c: SendPtr,
+    ldc: usize,
+    e: &Epilogue,
+    buf: &mut AlignedBuf,
+) {
+    let k = b.k;
+    let n = b.n;
+    let (mc_max, kc_max, nc_max) = tune();
+    let nc_panels = (nc_max / NR).max(1);
+    for ic in (0..rows).step_by(mc_max) {
+        let mc = mc_max.min(rows - ic);
+        let mpanels = mc.div_ceil(MR);
+        // The C block (mc x nc) stays in L2 while the reduction runs over it; A is packed
+        // again for each column block (cheap next to the block's arithmetic).
+        for q0 in (p0..p1).step_by(nc_panels) {
+            let q1 = (q0 + nc_panels).min(p1);
+            for k0 in (0..k).step_by(kc_max) {
+                let kc = kc_max.min(k - k0);
+                buf.resize(mpanels * kc * MR);
+                let packed = buf.as_mut_slice();
+                pack_a(a, lda, r0 + ic, mc, k0, kc, packed);
+                let last = k0 + kc == k;
+                for p in q0..q1 {
+                    let col0 = p * NR;
+                    let bp = b.panel(p, k0);
+                    for ip in 0..mpanels {
+                        let row0 = r0 + ic + ip * MR;
+                        let t = TileOut {
+                            // SAFETY: (row0, col0) is inside C: row0 < m, col0 < n.
+                            c: unsafe { c.0.add(row0 * ldc + col0) },
+                            ldc,
+                            rows: MR.min(r0 + rows - row0),
+                            cols: NR.min(n - col0),
+                            accumulate: k0 > 0,
+                            epilogue: if last { Some((e, row0, col0)) } else { None },
+                        };
+                        // SAFETY: the panels hold kc rows from here; the tile is inside C and only
+                        // this task writes it; the kernel was chosen for this CPU.
+                        unsafe { kernel.run(kc, packed[ip * kc * MR..].as_ptr(), bp, &t) };
+                    }
+                }
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn rand(n: usize, seed: u64) -> Vec<f32> {
+        let mut s = seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) | 1;
+        (0..n)
+            .map(|_| {
+                s ^= s << 13;
+                s ^= s >> 7;
+                s ^= s << 17;
+                ((s >> 40) as f32 / (1u64 << 24) as f32) * 2.0 - 1.0
+            })
+            .collect()
+    }
+
+    /// f64 reference of the whole epilogue.
+    fn reference(a: &[f32], lda: usize, m: usize, w: &[f32], k: usize, n: usize, e: &Epilogue) -> Vec<f32> {
+        let mut out = vec![0.0f32; m * n];
+        for i in 0..m {
+            for j in 0..n {
+                let mut acc = 0.0f64;
+                for kk in 0..k {
+                    acc += a[i * lda + kk] as f64 * w[j * k + kk] as f64;
+                }
+                out[i * n + j] = epilogue_scalar(e, i, j, acc as f32);
+            }
+        }
+        out
+    }
+
+    fn check(kernel: Kernel, m: usize, k: usize, n: usize, lda: usize, full_epilogue: bool) {
+        let a = rand(m * lda, 1 + m as u64);
+        let w = rand(n * k, 2 + n as u64);
+        let bias = rand(n, 3);
+        let scale = rand(n, 4);
+        let res = rand(m * n, 5);
+        let e = if full_epilogue {
+            Epilogue { bias: Some(&bias), act: Some(Act::Gelu), scale: Some(&scale), residual: Some((&res, n)) }
+        } else {
+            Epilogue::bias(Some(&bias))
+        };
+        let b = PackedB::from_nk(&w, n, k);
+        let mut c = vec![f32::NAN; m * n];
+        gemm_with(kernel, &a, lda, m, &b, &mut c, n, &e);
+        let want = reference(&a, lda, m, &w, k, n, &e);
+        for (i, (g, w)) in c.iter().zip(&want).enumerate() {
+            let tol = 1e-5 * (k as f32).sqrt().max(1.0) * w.abs().max(1.0);
+            assert!((g - w).abs() <= tol, "{kernel:?} m{m} k{k} n{n}: C[{i}] = {g}, want {w}");
+        }
+    }
+
+    fn kernels() -> Vec<Kernel> {
+        let mut v = vec![Kernel::Portable];
+        if Kernel::best() != Kernel::Portable {
+            v.push(Kernel::best());
+        }
+        v
+    }
+
+    #[test]
+    fn odd_shapes_match_a_reference() {
+        for kernel in kernels() {
+            for &(m, k, n) in &[(1, 1, 1), (1, 7, 3), (13, 5, 31), (14, 256, 32), (15, 257, 33), (29, 300, 65), (100, 64, 100), (3, 513, 2)] {
+                check(kernel, m, k, n, k, true);
+                check(kernel, m, k, n, k + 3, false);
+            }
+        }
+    }
+
+    #[test]
+    fn multithreaded_splits_match() {
+        // Big enough to be split over rows, and (few rows) over columns.
+        for kernel in kernels() {
+            check(kernel, 1161, 96, 80, 96, true);
+            check(kernel, 5, 1024, 700, 1024, true);
+            check(kernel, 1030, 520, 40, 520, false);
+        }
+    }
+
+    #[test]
+    fn empty_reduction_gives_the_epilogue_of_zero() {
+        let b = PackedB::from_kn(&[], 0, 3, 3);
+        let bias = [1.0, 2.0, 3.0];
+        let mut c = vec![0.0; 6];
+        gemm(&[], 0, 2, &b, &mut c, 3, &Epilogue::bias(Some(&bias)));
+        assert_eq!(c, [1.0, 2.0, 3.0, 1.0, 2.0, 3.0]);
+    }
+
+    #[test]
+    fn from_kn_and_from_nk_agree() {
+        let (k, n) = (37, 45);
+        let w = rand(n * k, 9);
+        let mut t = vec![0.0; k * n];
+        for j in 0..n {
+            for kk in 0..k {
+                t[kk * n + j] = w[j * k + kk];
+            }
+        }
+        assert_eq!(PackedB::from_nk(&w, n, k).data.as_slice(), PackedB::from_kn(&t, k, n, n).data.as_slice());
+    }
+}

@@ -1,0 +1,318 @@
+//! Element-wise math of the fused kernels: `exp`, `erf` and the activations, in
+//! AVX-512 (16 lanes) and in scalar form with the same formulas, so that the
+//! vector body and the tail of a row compute the same function.
+//!
+//! The formulas are ATen's vectorised CPU ones, so results sit as close to
+//! PyTorch as the operation order allows: GELU is `x/2 (1 + erf(x/sqrt 2))` with
+//! Abramowitz & Stegun 7.1.26 for `erf` (ATen's `Vectorized<float>::erf`, abs.
+//! error < 1.5e-7), sigmoid is `1 / (1 + exp(-x))`; `exp` is a Cephes-style
+//! range reduction with a degree-6 polynomial (< 2 ulp).
+
+/// Activation applied in a matmul epilogue.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Act {
+    /// Identity.
+    None,
+    /// Exact (erf) GELU.
+    Gelu,
+    /// tanh-approximated GELU (`gelu_new`, `gelu_pytorch_tanh`).
+    GeluTanh,
+    /// `x * sigmoid(1.702 x)` (CLIP).
+    QuickGelu,
+    /// `max(x, 0)`.
+    Relu,
+    /// `x * sigmoid(x)`.
+    Silu,
+}
+
+const LOG2E: f32 = std::f32::consts::LOG2_E;
+// ln 2 split so that `n * LN2_HI` is exact for the |n| <= 150 that occur.
+const LN2_HI: f32 = 0.693_359_4;
+const LN2_LO: f32 = -2.121_944_4e-4;
+// Below this exp underflows to 0 (2^-150 rounds to zero), so -inf and masked scores give exactly 0.
+const EXP_LO: f32 = -104.0;
+const EXP_HI: f32 = 88.722_83;
+const EXP_P: [f32; 6] = [1.987_569_2e-4, 1.398_2e-3, 8.333_452e-3, 4.166_579_6e-2, 0.166_666_65, 0.5];
+const ERF_P: f32 = 0.327_591_1;
+const ERF_A: [f32; 5] = [1.061_405_4, -1.453_152_1, 1.421_413_8, -0.284_496_74, 0.254_829_6];
+const SQRT1_2: f32 = std::f32::consts::FRAC_1_SQRT_2;
+
+/// `exp(x)`, scalar twin of the vector version.
+#[inline]
+pub fn exp(x: f32) -> f32 {
+    let x = x.clamp(EXP_LO, EXP_HI);
+    let n = (x * LOG2E).round_ties_even();
+    let r = n.mul_add(-LN2_LO, n.mul_add(-LN2_HI, x));
+    let mut p = EXP_P[0];
+    for c in &EXP_P[1..] {
+        p = p.mul_add(r, *c);
+    }
+    let y = (p * r).mul_add(r, r) + 1.0;
+    // y * 2^n, in two steps so that n down to -150 does not overflow the exponent field.
+    let n = n as i32;
+    let (n1, n2) = (n / 2, n - n / 2);
+    y * f32::from_bits(((n1 + 127) as u32) << 23) * f32::from_bits(((n2 + 127) as u32) << 23)
+}
+
+/// `erf(x)` (A&S 7.1.26, as ATen's vectorised kernel).
+#[inline]
+pub fn erf(x: f32) -> f32 {
+    let ax = x.abs();
+    let t = 1.0 / ERF_P.mul_add(ax, 1.0);
+    let mut r = ERF_A[0];
+    for c in &ERF_A[1..] {
+        r = r.mul_add(t, *c);
+    }
+    let e = exp(-(x * x));
+    let y = (-e * t).mul_add(r, 1.0);
+    y.copysign(x)
+}
+
+/// Scalar activation.
+#[inline]
+pub fn act(a: Act, x: f32) -> f32 {
+    match a {
+        Act::None => x,
+        Act::Gelu => x * 0.5 * (1.0 + erf(x * SQRT1_2)),
+        Act::GeluTanh => {
+            // ATen: 0.5 x (1 + tanh(sqrt(2/pi) (x + 0.044715 x^3)))
+            let inner = (2.0f32 / std::f32::consts::PI).sqrt() * (x + 0.044715 * x * x * x);
+            0.5 * x * (1.0 + inner.tanh())
+        }
+        Act::QuickGelu => x * (1.0 / (1.0 + exp(-(1.702 * x)))),
+        Act::Relu => x.max(0.0),
+        Act::Silu => x / (1.0 + exp(-x)),
+    }
+}
+
+/// Applies `a` to every element.
+pub fn act_slice(a: Act, xs: &mut [f32]) {
+    if a == Act::None {
+        return;
+    }
+    #[cfg(target_arch = "x86_64")]
+    if super::avx512() {
+        // SAFETY: the CPU has AVX-512F (checked above).
+        unsafe { avx512::act_slice(a, xs) };
+        return;
+    }
+    for x in xs {
+        *x = act(a, *x);
+    }
+}
+
+/// [`act_slice`] in parallel chunks.
+pub fn act_slice_par(a: Act, xs: &mut [f32]) {
+    use rayon::prelude::*;
+    if xs.len() < 1 << 15 {
+        act_slice(a, xs);
+    } else {
+        xs.par_chunks_mut(1 << 14).for_each(|c| act_slice(a, c));
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+pub(crate) mod avx512 {
+    //! 16-lane versions. Every function needs AVX-512F; they are inlined into
+    //! kernels compiled with that feature.
+    use super::*;
+    use std::arch::x86_64::*;
+
+    /// `exp` on 16 lanes.
+    #[inline]
+    #[target_feature(enable = "avx512f")]
+    pub fn exp(x: __m512) -> __m512 {
+        let x = _mm512_min_ps(_mm512_max_ps(x, _mm512_set1_ps(EXP_LO)), _mm512_set1_ps(EXP_HI));
+        let n = _mm512_roundscale_ps::<{ _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC }>(_mm512_mul_ps(x, _mm512_set1_ps(LOG2E)));
+        let r = _mm512_fnmadd_ps(n, _mm512_set1_ps(LN2_HI), x);
+        let r = _mm512_fnmadd_ps(n, _mm512_set1_ps(LN2_LO), r);
+        let mut p = _mm512_set1_ps(EXP_P[0]);
+        p = _mm512_fmadd_ps(p, r, _mm512_set1_ps(EXP_P[1]));
+        p = _mm512_fmadd_ps(p, r, _mm512_set1_ps(EXP_P[2]));
+        p = _mm512_fmadd_ps(p, r, _mm512_set1_ps(EXP_P[3]));
+        p = _mm512_fmadd_ps(p, r, _mm512_set1_ps(EXP_P[4]));
+        p = _mm512_fmadd_ps(p, r, _mm512_set1_ps(EXP_P[5]));
+        let y = _mm512_add_ps(_mm512_fmadd_ps(_mm512_mul_ps(p, r), r, r), _mm512_set1_ps(1.0));
+        // vscalefps: y * 2^n with correct underflow to 0.
+        _mm512_scalef_ps(y, n)
+    }
+
+    /// `erf` on 16 lanes.
+    #[inline]
+    #[target_feature(enable = "avx512f")]
+    pub fn erf(x: __m512) -> __m512 {
+        let sign = _mm512_castsi512_ps(_mm512_and_si512(_mm512_castps_si512(x), _mm512_set1_epi32(i32::MIN)));
+        let ax = _mm512_abs_ps(x);
+        let one = _mm512_set1_ps(1.0);
+        let t = _mm512_div_ps(one, _mm512_fmadd_ps(_mm512_set1_ps(ERF_P), ax, one));
+        let mut r = _mm512_set1_ps(ERF_A[0]);
+        r = _mm512_fmadd_ps(r, t, _mm512_set1_ps(ERF_A[1]));
+        r = _mm512_fmadd_ps(r, t, _mm512_set1_ps(ERF_A[2]));
+        r = _mm512_fmadd_ps(r, t, _mm512_set1_ps(ERF_A[3]));
+        r = _mm512_fmadd_ps(r, t, _mm512_set1_ps(ERF_A[4]));
+        let e = exp(_mm512_sub_ps(_mm512_setzero_ps(), _mm512_mul_ps(x, x)));
+        let y = _mm512_fnmadd_ps(_mm512_mul_ps(e, t), r, one);
+        _mm512_castsi512_ps(_mm512_or_si512(_mm512_castps_si512(y), _mm512_castps_si512(sign)))
+    }
+
+    /// `1 / (1 + exp(-x))`.
+    #[inline]
+    #[target_feature(enable = "avx512f")]
+    fn sigmoid(x: __m512) -> __m512 {
+        let one = _mm512_set1_ps(1.0);
+        _mm512_div_ps(one, _mm512_add_ps(one, exp(_mm512_sub_ps(_mm512_setzero_ps(), x))))
+    }
+
+    /// The activation on 16 lanes.
+    #[inline]
+    #[target_feature(enable = "avx512f")]
+    pub fn act(a: Act, x: __m512) -> __m512 {
+        match a {
+            Act::None => x,
+            Act::Gelu => {
+                let e = erf(_mm512_mul_ps(x, _mm512_set1_ps(SQRT1_2)));
+                _mm512_mul_ps(_mm512_mul_ps(x, _mm512_set1_ps(0.5)), _mm512_add_ps(_mm512_set1_ps(1.0), e))
+            }
+            Act::GeluTanh => {
+                // Rare (no model here uses it on a hot path): lane by lane with the scalar formula.
+                let mut v = [0.0f32; 16];
+                // SAFETY: v holds 16 floats.
+                unsafe { _mm512_storeu_ps(v.as_mut_ptr(), x) };
+                for e in &mut v {
+                    *e = super::act(Act::GeluTanh, *e);
+                }
+                // SAFETY: as above.
+                unsafe { _mm512_loadu_ps(v.as_ptr()) }
+            }
+            Act::QuickGelu => _mm512_mul_ps(x, sigmoid(_mm512_mul_ps(x, _mm512_set1_ps(1.702)))),
+            Act::Relu => _mm512_max_ps(x, _mm512_setzero_ps()),
+            Act::Silu => {
+                let one = _mm512_set1_ps(1.0);
+                _mm512_div_ps(x, _mm512_add_ps(one, exp(_mm512_sub_ps(_mm512_setzero_ps(), x))))
+            }
+        }
+    }
+
+    /// A mask of the first `n` (< 16) lanes.
+    #[inline]
+    pub fn tail_mask(n: usize) -> __mmask16 {
+        ((1u32 << n) - 1) as __mmask16
+    }
+
+    /// [`super::act_slice`] on 16 lanes at a time.
+    ///
+    /// # Safety
+    /// The CPU must have AVX-512F.
+    #[target_feature(enable = "avx512f")]
+    pub unsafe fn act_slice(a: Act, xs: &mut [f32]) {
+        let n = xs.len();
+        let p = xs.as_mut_ptr();
+        let mut i = 0;
+        // SAFETY: every access is inside xs (full vectors below n, a masked one for the tail).
+        unsafe {
+            while i + 16 <= n {
+                _mm512_storeu_ps(p.add(i), act(a, _mm512_loadu_ps(p.add(i))));
+                i += 16;
+            }
+            if i < n {
+                let m = tail_mask(n - i);
+                let v = _mm512_maskz_loadu_ps(m, p.add(i));
+                _mm512_mask_storeu_ps(p.add(i), m, act(a, v));
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn erf_ref(x: f64) -> f64 {
+        // erf by its Taylor series (|x| < 3) or the continued fraction of erfc, to 1e-15.
+        if x.abs() < 3.0 {
+            let mut sum = 0.0;
+            let mut term = x;
+            let mut n = 0.0;
+            while term.abs() > 1e-18 {
+                sum += term / (2.0 * n + 1.0);
+                n += 1.0;
+                term *= -x * x / n;
+            }
+            sum * 2.0 / std::f64::consts::PI.sqrt()
+        } else {
+            let ax = x.abs();
+            let mut f = 0.0;
+            for k in (1..60).rev() {
+                f = (k as f64 / 2.0) / (ax + f);
+            }
+            let erfc = (-ax * ax).exp() / std::f64::consts::PI.sqrt() / (ax + f);
+            (1.0 - erfc).copysign(x)
+        }
+    }
+
+    fn grid() -> Vec<f32> {
+        (-4000..=4000).map(|i| i as f32 * 0.0025 * 4.0).chain([0.0, -0.0, 1e-30, -1e-30, 1e-6, 88.0, -88.0, -103.0]).collect()
+    }
+
+    #[test]
+    fn exp_is_within_two_ulp() {
+        for x in grid().into_iter().chain((-870..=887).map(|i| i as f32 * 0.1)) {
+            let want = (x as f64).exp();
+            let got = exp(x) as f64;
+            if want < f32::MIN_POSITIVE as f64 {
+                assert!(got < 2.0 * f32::MIN_POSITIVE as f64, "exp({x}) = {got}, want {want}");
+                continue;
+            }
+            let ulp = (want as f32).to_bits().abs_diff((got as f32).to_bits());
+            assert!(ulp <= 2, "exp({x}): {got} vs {want} ({ulp} ulp)");
+        }
+        assert_eq!(exp(f32::NEG_INFINITY), 0.0);
+        assert_eq!(exp(-104.0), 0.0);
+    }
+
+    #[test]
+    fn erf_is_within_the_formula_error() {
+        // A&S 7.1.26 is within 1.5e-7 in exact arithmetic; evaluated in f32 (as ATen does) the
+        // rounding of `1 - r t e` (|r t e| < 1) adds a few ulps of 1.
+        let mut worst = 0.0f64;
+        for x in grid() {
+            let e = (erf(x) as f64 - erf_ref(x as f64)).abs();
+            worst = worst.max(e);
+            assert!(e < 1.5e-7 + 4.0 * f32::EPSILON as f64, "erf({x}): {} vs {} ({e})", erf(x), erf_ref(x as f64));
+        }
+        eprintln!("erf: max abs error {worst:e}");
+    }
+
+    #[test]
+    fn activations_match_their_definitions() {
+        for x in grid() {
+            let xd = x as f64;
+            let sig = |v: f64| 1.0 / (1.0 + (-v).exp());
+            let cases = [
+                (Act::Gelu, xd * 0.5 * (1.0 + erf_ref(xd / 2f64.sqrt()))),
+                (Act::QuickGelu, xd * sig(1.702 * xd)),
+                (Act::Silu, xd * sig(xd)),
+                (Act::Relu, xd.max(0.0)),
+                (Act::None, xd),
+            ];
+            for (a, want) in cases {
+                let got = act(a, x) as f64;
+                assert!((got - want).abs() <= 4e-7 * want.abs().max(1.0), "{a:?}({x}) = {got}, want {want}");
+            }
+        }
+    }
+
+    #[test]
+    fn vector_and_scalar_forms_agree() {
+        let xs = grid();
+        for a in [Act::Gelu, Act::GeluTanh, Act::QuickGelu, Act::Relu, Act::Silu] {
+            // Odd length: exercises the masked tail.
+            let mut v: Vec<f32> = xs.iter().copied().take(8003).collect();
+            act_slice(a, &mut v);
+            for (x, y) in xs.iter().zip(&v) {
+                let want = act(a, *x);
+                assert!((want - y).abs() <= 2e-7 * want.abs().max(1.0), "{a:?}({x}): vector {y}, scalar {want}");
+            }
+        }
+    }
+}
