@@ -1,7 +1,8 @@
 //! Hugging Face checkpoints: `config.json` + `model.safetensors`.
 //!
-//! A [`TensorFile`] reads a whole safetensors file into host memory once and
-//! hands tensors out by name. Every tensor is *taken* at most once, so after a
+//! A [`TensorFile`] reads a safetensors file's header and hands tensors out by
+//! name, reading each one's bytes when it is taken (so loading a model holds
+//! one tensor's bytes at a time, not the file). Every tensor is *taken* at most once, so after a
 //! model has loaded, whatever is left in the file is a tensor the model does
 //! not know about, and [`Weights::finish`] reports it: a checkpoint either
 //! loads completely or fails with a message naming the file and the tensors.
@@ -13,7 +14,8 @@ use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
 use burn::tensor::{Device, Int, Tensor, TensorData};
-use safetensors::{Dtype, SafeTensors};
+use safetensors::Dtype;
+use safetensors::tensor::Metadata;
 use serde::de::DeserializeOwned;
 
 use crate::error::{Error, Result};
@@ -92,40 +94,91 @@ fn from_le<T, const N: usize>(bytes: &[u8], f: fn([u8; N]) -> T) -> Vec<T> {
     bytes.chunks_exact(N).map(|c| f(c.try_into().expect("chunk of N bytes"))).collect()
 }
 
-/// A safetensors file held in memory, tensors taken out by name.
+/// Little-endian bytes of one stored tensor as host data.
+fn decode(dtype: Dtype, raw: &[u8]) -> HostData {
+    match dtype {
+        Dtype::F32 => HostData::F32(from_le(raw, f32::from_le_bytes)),
+        Dtype::F16 => HostData::F16(from_le(raw, |b: [u8; 2]| half::f16::from_le_bytes(b))),
+        Dtype::BF16 => HostData::BF16(from_le(raw, |b: [u8; 2]| half::bf16::from_le_bytes(b))),
+        Dtype::I64 => HostData::I64(from_le(raw, i64::from_le_bytes)),
+        Dtype::I32 => HostData::I32(from_le(raw, i32::from_le_bytes)),
+        Dtype::BOOL => HostData::Bool(raw.iter().map(|&b| b != 0).collect()),
+        other => HostData::Other(format!("{other:?}")),
+    }
+}
+
+/// Where a tensor's elements are until it is taken.
+#[derive(Debug)]
+enum Slot {
+    /// In memory.
+    Host(HostTensor),
+    /// In the file: `len` bytes of `dtype` at byte `offset`.
+    Stored { dtype: Dtype, shape: Vec<usize>, offset: u64, len: usize },
+    /// Seeded noise, made on demand (see [`random_file`]).
+    Random { shape: Vec<usize>, state: u64, half_width: f32 },
+}
+
+impl Slot {
+    fn shape(&self) -> &[usize] {
+        match self {
+            Slot::Host(t) => &t.shape,
+            Slot::Stored { shape, .. } | Slot::Random { shape, .. } => shape,
+        }
+    }
+}
+
+/// The largest safetensors header accepted (the `safetensors` crate's limit):
+/// a header claiming more is an error before anything is allocated.
+const MAX_HEADER: u64 = 100_000_000;
+
+/// Tensors by name, from a safetensors file (read one tensor at a time, when
+/// taken: a model loads with one tensor's bytes in memory besides what it
+/// keeps), built in memory, or seeded noise.
 #[derive(Debug)]
 pub struct TensorFile {
     path: PathBuf,
-    tensors: BTreeMap<String, HostTensor>,
+    tensors: BTreeMap<String, Slot>,
+    file: Option<std::fs::File>,
 }
 
 impl TensorFile {
-    /// Reads and parses `path`. A missing, truncated or malformed file is an error.
+    /// Opens `path` and reads its header. A missing or unreadable file, a
+    /// malformed header, or a data section that does not match it (a truncated
+    /// file) is an error naming the file.
     pub fn open(path: impl AsRef<Path>) -> Result<Self> {
+        use std::io::Read;
         let path = path.as_ref().to_path_buf();
-        let bytes = std::fs::read(&path).map_err(|e| Error::io(&path, e))?;
-        let st = SafeTensors::deserialize(&bytes)
-            .map_err(|e| Error::Safetensors { path: path.clone(), message: e.to_string() })?;
-        let mut tensors = BTreeMap::new();
-        for (name, view) in st.tensors() {
-            let raw = view.data();
-            let data = match view.dtype() {
-                Dtype::F32 => HostData::F32(from_le(raw, f32::from_le_bytes)),
-                Dtype::F16 => HostData::F16(from_le(raw, |b: [u8; 2]| half::f16::from_le_bytes(b))),
-                Dtype::BF16 => HostData::BF16(from_le(raw, |b: [u8; 2]| half::bf16::from_le_bytes(b))),
-                Dtype::I64 => HostData::I64(from_le(raw, i64::from_le_bytes)),
-                Dtype::I32 => HostData::I32(from_le(raw, i32::from_le_bytes)),
-                Dtype::BOOL => HostData::Bool(raw.iter().map(|&b| b != 0).collect()),
-                other => HostData::Other(format!("{other:?}")),
-            };
-            tensors.insert(name, HostTensor { shape: view.shape().to_vec(), data });
+        let bad = |message: String| Error::Safetensors { path: path.clone(), message };
+        let mut file = std::fs::File::open(&path).map_err(|e| Error::io(&path, e))?;
+        let file_len = file.metadata().map_err(|e| Error::io(&path, e))?.len();
+        let mut n = [0u8; 8];
+        file.read_exact(&mut n).map_err(|_| bad(format!("{file_len} bytes, too short for a header")))?;
+        let n = u64::from_le_bytes(n);
+        if n > MAX_HEADER || 8 + n > file_len {
+            return Err(bad(format!("header claims {n} bytes; the file has {file_len} (truncated, or not a safetensors file)")));
         }
-        Ok(TensorFile { path, tensors })
+        let mut header = vec![0u8; n as usize];
+        file.read_exact(&mut header).map_err(|e| Error::io(&path, e))?;
+        let meta: Metadata = serde_json::from_slice(&header).map_err(|e| bad(format!("invalid header: {e}")))?;
+        let data_len = meta.data_len() as u64;
+        if 8 + n + data_len != file_len {
+            return Err(bad(format!("header describes {} bytes of tensors, the file holds {} (truncated?)", data_len, file_len - 8 - n)));
+        }
+        let base = 8 + n;
+        let tensors = meta
+            .tensors()
+            .into_iter()
+            .map(|(name, info)| {
+                let (start, end) = info.data_offsets;
+                (name, Slot::Stored { dtype: info.dtype, shape: info.shape.clone(), offset: base + start as u64, len: end - start })
+            })
+            .collect();
+        Ok(TensorFile { path, tensors, file: Some(file) })
     }
 
     /// A tensor file built in memory; `label` stands in for a path in messages.
     pub fn from_tensors(label: impl Into<PathBuf>, tensors: BTreeMap<String, HostTensor>) -> Self {
-        TensorFile { path: label.into(), tensors }
+        TensorFile { path: label.into(), tensors: tensors.into_iter().map(|(k, t)| (k, Slot::Host(t))).collect(), file: None }
     }
 
     /// The file this came from.
@@ -145,24 +198,45 @@ impl TensorFile {
 
     /// Shape of a tensor not taken yet.
     pub fn shape_of(&self, key: &str) -> Option<&[usize]> {
-        self.tensors.get(key).map(|t| t.shape.as_slice())
+        self.tensors.get(key).map(Slot::shape)
     }
 
     /// Takes a tensor out of the file. `expected` is only used in the error message.
     pub fn take(&mut self, key: &str, expected: &[usize]) -> Result<HostTensor> {
-        self.tensors.remove(key).ok_or_else(|| Error::MissingTensor {
+        let slot = self.tensors.remove(key).ok_or_else(|| Error::MissingTensor {
             path: self.path.clone(),
             key: key.to_string(),
             expected: expected.to_vec(),
-        })
+        })?;
+        self.load(slot)
     }
 
-    /// Takes a float tensor of exactly `shape`, widened to f32.
-    pub fn take_f32(&mut self, key: &str, shape: &[usize]) -> Result<Vec<f32>> {
-        let t = self.take(key, shape)?;
-        if t.shape != shape {
-            return Err(self.shape_error(key, format!("{shape:?}"), t.shape));
+    fn load(&self, slot: Slot) -> Result<HostTensor> {
+        match slot {
+            Slot::Host(t) => Ok(t),
+            Slot::Stored { dtype, shape, offset, len } => {
+                let mut raw = vec![0u8; len];
+                let file = self.file.as_ref().expect("stored tensors come with their file");
+                read_at(file, &mut raw, offset).map_err(|e| Error::io(&self.path, e))?;
+                Ok(HostTensor { shape, data: decode(dtype, &raw) })
+            }
+            Slot::Random { shape, state, half_width } => {
+                let n = shape.iter().product();
+                Ok(HostTensor::f32(shape, noise(state, n, half_width)))
+            }
         }
+    }
+
+    /// Takes a float tensor of exactly `shape`, widened to f32 (the shape is checked before its bytes are read).
+    pub fn take_f32(&mut self, key: &str, shape: &[usize]) -> Result<Vec<f32>> {
+        if let Some(found) = self.shape_of(key)
+            && found != shape
+        {
+            let found = found.to_vec();
+            self.tensors.remove(key);
+            return Err(self.shape_error(key, format!("{shape:?}"), found));
+        }
+        let t = self.take(key, shape)?;
         t.into_f32().map_err(|found| Error::DType {
             path: self.path.clone(),
             key: key.to_string(),
@@ -189,6 +263,21 @@ impl TensorFile {
             Err(Error::UnexpectedTensors { path: self.path, keys: self.tensors.into_keys().collect() })
         }
     }
+}
+
+/// `pread` of the whole buffer at `offset`.
+#[cfg(unix)]
+fn read_at(file: &std::fs::File, buf: &mut [u8], offset: u64) -> std::io::Result<()> {
+    std::os::unix::fs::FileExt::read_exact_at(file, buf, offset)
+}
+
+/// Seek + read of the whole buffer at `offset`.
+#[cfg(not(unix))]
+fn read_at(file: &std::fs::File, buf: &mut [u8], offset: u64) -> std::io::Result<()> {
+    use std::io::{Read, Seek, SeekFrom};
+    let mut f = file;
+    f.seek(SeekFrom::Start(offset))?;
+    f.read_exact(buf)
 }
 
 /// Model weights on a device: a [`TensorFile`] plus the device to put tensors on.
@@ -323,27 +412,40 @@ pub fn write_safetensors(path: impl AsRef<Path>, tensors: &[(String, HostTensor)
     })
 }
 
+/// splitmix64's state advances by this constant per draw, so the stream can be entered anywhere.
+const SPLITMIX_GAMMA: u64 = 0x9E37_79B9_7F4A_7C15;
+
+/// `n` values of the stream from `state` on, uniform in `[-half_width, half_width]`.
+fn noise(mut state: u64, n: usize, half_width: f32) -> Vec<f32> {
+    (0..n)
+        .map(|_| {
+            state = state.wrapping_add(SPLITMIX_GAMMA);
+            let mut z = state;
+            z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+            z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+            z ^= z >> 31;
+            ((z >> 40) as f32 / (1u64 << 24) as f32 * 2.0 - 1.0) * half_width
+        })
+        .collect()
+}
+
 /// Seeded pseudo-random f32 tensors of the given names and shapes, uniform in
 /// `[-scale*sqrt(3), scale*sqrt(3)]` (std `scale`): for shape tests and
 /// benchmarks of full-size architectures, where no real weights may be downloaded.
+/// One splitmix64 stream runs over the tensors in the order given (mirrored
+/// bit for bit by `tools/fixtures/decoder.py`); each tensor is generated when
+/// taken, from its place in the stream, so a model never holds the whole file.
 pub fn random_file(shapes: &[(String, Vec<usize>)], seed: u64, scale: f32) -> TensorFile {
-    let mut state = seed ^ 0x9E37_79B9_7F4A_7C15;
-    let mut next = move || {
-        // splitmix64
-        state = state.wrapping_add(0x9E37_79B9_7F4A_7C15);
-        let mut z = state;
-        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-        z ^ (z >> 31)
-    };
+    let mut state = seed ^ SPLITMIX_GAMMA;
     let half_width = scale * 3f32.sqrt();
     let tensors = shapes
         .iter()
         .map(|(name, shape)| {
-            let n = shape.iter().product();
-            let data = (0..n).map(|_| ((next() >> 40) as f32 / (1u64 << 24) as f32 * 2.0 - 1.0) * half_width).collect();
-            (name.clone(), HostTensor::f32(shape.clone(), data))
+            let slot = Slot::Random { shape: shape.clone(), state, half_width };
+            let n: usize = shape.iter().product();
+            state = state.wrapping_add(SPLITMIX_GAMMA.wrapping_mul(n as u64));
+            (name.clone(), slot)
         })
         .collect();
-    TensorFile::from_tensors(format!("<random weights, seed {seed}>"), tensors)
+    TensorFile { path: format!("<random weights, seed {seed}>").into(), tensors, file: None }
 }

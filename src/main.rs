@@ -5,6 +5,9 @@ use std::process::ExitCode;
 use std::time::Instant;
 
 use clap::{Args, Parser, Subcommand, ValueEnum};
+
+#[global_allocator]
+static ALLOC: mimalloc::MiMalloc = mimalloc::MiMalloc;
 use lastmeter::infer::ModelKind;
 use lastmeter::runtime::Precision;
 use lastmeter::pipeline::{BoxChoice, IouKind, Models, Policy, PolicyConfig, Timings, ViewSet, debug};

@@ -179,7 +179,21 @@ def step_cached_case():
 
 CASES = {"decoder": decoder_case, "dinov2": dinov2_case, "owlv2": owlv2_case, "owlv2_text": owlv2_text_case,
          "sam2_image": sam2_image_case, "sam2_decoder": sam2_decoder_case,
-         "step_reference": step_reference_case, "step_cached": step_cached_case}
+         "step_reference": step_reference_case, "step_cached": step_cached_case,
+         # `lastmeter bench step`'s name for the warm step.
+         "step": step_cached_case}
+
+
+def peak_rss_mb():
+    """VmHWM of this process (Linux), MiB."""
+    try:
+        with open("/proc/self/status") as f:
+            for line in f:
+                if line.startswith("VmHWM:"):
+                    return int(line.split()[1]) / 1024.0
+    except OSError:
+        pass
+    return None
 
 
 def main():
@@ -188,6 +202,7 @@ def main():
     ap.add_argument("--threads", type=int, default=os.cpu_count())
     ap.add_argument("--runs", type=int, default=10)
     ap.add_argument("--warmup", type=int, default=2)
+    ap.add_argument("--json", action="store_true", help="one JSON line (what tools/compare_speed.py reads)")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     name, fn = CASES[args.case]()
@@ -199,6 +214,12 @@ def main():
             t = time.perf_counter()
             fn()
             times.append(time.perf_counter() - t)
+    if args.json:
+        import json
+        print(json.dumps({"case": args.case, "name": name, "torch": torch.__version__, "threads": args.threads,
+                          "runs_ms": [t * 1e3 for t in times], "median_ms": statistics.median(times) * 1e3,
+                          "min_ms": min(times) * 1e3, "peak_rss_mb": peak_rss_mb()}))
+        return
     print(f"{name}: torch {torch.__version__}, {args.threads} threads, {args.runs} runs: "
           f"median {statistics.median(times) * 1e3:.1f} ms, min {min(times) * 1e3:.1f} ms")
 

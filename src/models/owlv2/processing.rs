@@ -65,7 +65,7 @@ pub fn preprocess_chw(chw: &[f32], height: usize, width: usize, size: usize) -> 
     // factors = tensor(input) / tensor(output) in f32; sigma = clamp((f - 1) / 2, min=0).
     let factor = s as f32 / size as f32;
     let sigma = ((factor - 1.0) / 2.0).max(0.0);
-    let filtered = if sigma == 0.0 { square } else { gaussian_blur(&square, s, sigma) };
+    let filtered = if sigma == 0.0 { square } else { gaussian_blur(&square, s, height, sigma) };
     let mut out = resize(&filtered, 3, (s, s), (size, size), Filter::Bilinear);
     let plane = size * size;
     for c in 0..3 {
@@ -95,8 +95,12 @@ pub fn gaussian_kernel(k: usize, sigma: f32) -> Vec<f32> {
 }
 
 /// `tvF.gaussian_blur` of a `[3, s, s]` image with kernel `2*ceil(3 sigma)+1` and reflect padding,
-/// done separably (the 2-D kernel is the outer product of the 1-D one).
-fn gaussian_blur(img: &[f32], s: usize, sigma: f32) -> Vec<f32> {
+/// done separably (the 2-D kernel is the outer product of the 1-D one). Only the first
+/// `rows` rows may be non-zero (the image above its zero padding): the others blur to exactly
+/// zero and are skipped (beyond the kernel's reach of the image). Rows run in parallel; each
+/// output is summed tap by tap in kernel order.
+fn gaussian_blur(img: &[f32], s: usize, rows: usize, sigma: f32) -> Vec<f32> {
+    use rayon::prelude::*;
     let k = 2 * (3.0 * sigma).ceil() as usize + 1;
     let kernel = gaussian_kernel(k, sigma);
     let r = k / 2;
@@ -107,28 +111,33 @@ fn gaussian_blur(img: &[f32], s: usize, sigma: f32) -> Vec<f32> {
         let j = if i < 0 { -i } else if i >= n { 2 * (n - 1) - i } else { i };
         j.clamp(0, n - 1) as usize
     };
+    // Rows that can differ from zero after each pass (a reflected tap near the bottom edge
+    // only reaches padding rows, which are zero, as long as the image leaves r rows of padding).
+    let live = |n: usize| if n + r < s { n } else { s };
+    let tmp_rows = live(rows);
+    let out_rows = live((rows + r).min(s));
     let mut tmp = vec![0.0f32; img.len()];
-    for c in 0..3 {
-        for y in 0..s {
-            let row = &img[(c * s + y) * s..][..s];
-            let dst = &mut tmp[(c * s + y) * s..][..s];
-            for (x, d) in dst.iter_mut().enumerate() {
+    tmp.par_chunks_mut(s).enumerate().filter(|(i, _)| i % s < tmp_rows).for_each(|(i, dst)| {
+        let row = &img[i * s..][..s];
+        for (x, d) in dst.iter_mut().enumerate() {
+            if x >= r && x + r < s {
+                let src = &row[x - r..][..k];
+                *d = kernel.iter().zip(src).map(|(&w, &v)| w * v).sum();
+            } else {
                 *d = kernel.iter().enumerate().map(|(t, &w)| w * row[reflect(x as isize + t as isize - r as isize)]).sum();
             }
         }
-    }
+    });
     let mut out = vec![0.0f32; img.len()];
-    for c in 0..3 {
-        for y in 0..s {
-            let dst = &mut out[(c * s + y) * s..][..s];
-            for (t, &w) in kernel.iter().enumerate() {
-                let src = &tmp[(c * s + reflect(y as isize + t as isize - r as isize)) * s..][..s];
-                for (d, &v) in dst.iter_mut().zip(src) {
-                    *d += w * v;
-                }
+    out.par_chunks_mut(s).enumerate().filter(|(i, _)| i % s < out_rows).for_each(|(i, dst)| {
+        let (c, y) = (i / s, i % s);
+        for (t, &w) in kernel.iter().enumerate() {
+            let src = &tmp[(c * s + reflect(y as isize + t as isize - r as isize)) * s..][..s];
+            for (d, &v) in dst.iter_mut().zip(src) {
+                *d += w * v;
             }
         }
-    }
+    });
     out
 }
 

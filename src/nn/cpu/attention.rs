@@ -15,7 +15,7 @@ use std::mem::MaybeUninit;
 
 use rayon::prelude::*;
 
-use super::gemm::{AlignedBuf, KC, Kernel, MR, NR, SendPtr, tile};
+use super::gemm::{AlignedBuf, KC, Kernel, MR, NR, SendPtr, pack_a, tile};
 use super::math;
 
 /// Where the heads of one operand lie: element `(b, h, t, d)` is
@@ -179,22 +179,7 @@ fn head(
     // Keys as A panels [hd][MR]: S^T = K . Q^T reduces over the head dimension.
     sc.k_panels.resize(kp * hd * MR);
     let kpan = sc.k_panels.as_mut_slice();
-    for p in 0..kp {
-        let dst = &mut kpan[p * hd * MR..][..hd * MR];
-        for i in 0..MR {
-            let key = p * MR + i;
-            if key < nk {
-                let src = &k.data[k.at(b, h, key)..][..hd];
-                for (d, &x) in src.iter().enumerate() {
-                    dst[d * MR + i] = x;
-                }
-            } else {
-                for d in 0..hd {
-                    dst[d * MR + i] = 0.0;
-                }
-            }
-        }
-    }
+    pack_a(&k.data[k.at(b, h, 0)..], k.token_stride, 0, nk, 0, hd, kpan);
     // Values transposed, as A panels [nk][MR]: O^T = V^T . P^T reduces over keys.
     sc.v_panels.resize(vp * nk * MR);
     let vpan = sc.v_panels.as_mut_slice();
@@ -216,18 +201,7 @@ fn head(
         let nt = NR.min(nq - q0);
         // Q^T tile [hd][NR], scaled, zero columns past the last query.
         let qt = sc.q_t.as_mut_slice();
-        for j in 0..NR {
-            if j < nt {
-                let src = &q.data[q.at(b, h, q0 + j)..][..hd];
-                for (d, &x) in src.iter().enumerate() {
-                    qt[d * NR + j] = x * scale;
-                }
-            } else {
-                for d in 0..hd {
-                    qt[d * NR + j] = 0.0;
-                }
-            }
-        }
+        pack_qt(&q.data[q.at(b, h, q0)..], q.token_stride, nt, hd, scale, qt);
         let st = sc.s_t.as_mut_slice();
         for p in 0..kp {
             // SAFETY: panel p holds hd * MR floats, the Q^T tile hd * NR; rows p*MR.. of S^T are in the buffer.
@@ -254,13 +228,54 @@ fn head(
                 };
             }
         }
-        for j in 0..nt {
-            let inv = if sums[j] > 0.0 { 1.0 / sums[j] } else { 0.0 };
-            // SAFETY: row (b, q0 + j) of out, columns h*hd..(h+1)*hd: inside out, and only this task writes them.
-            let dst = unsafe { std::slice::from_raw_parts_mut(out.0.add((b * nq + q0 + j) * width + h * hd), hd) };
-            for (d, o) in dst.iter_mut().enumerate() {
-                *o = ot[d * NR + j] * inv;
-            }
+        let mut inv = [0.0f32; NR];
+        for (i, &s) in inv.iter_mut().zip(&sums) {
+            *i = if s > 0.0 { 1.0 / s } else { 0.0 };
+        }
+        // SAFETY: rows (b, q0..q0 + nt) of out, columns h*hd..(h+1)*hd: inside out, and only this task writes them.
+        unsafe { unpack_ot(ot, hd, nt, &inv, out.0.add((b * nq + q0) * width + h * hd), width) };
+    }
+}
+
+/// The Q^T tile `[hd][NR]`: `nt <= NR` query rows of `hd` values (row stride
+/// `ld`) times `scale`, transposed; columns past `nt` zero.
+fn pack_qt(q: &[f32], ld: usize, nt: usize, hd: usize, scale: f32, qt: &mut [f32]) {
+    assert!(qt.len() >= hd * NR && (nt == 0 || q.len() >= (nt - 1) * ld + hd), "pack_qt: buffers too small");
+    #[cfg(target_arch = "x86_64")]
+    if super::avx512() {
+        for half in 0..NR / 16 {
+            let rows = nt.saturating_sub(16 * half).min(16);
+            // SAFETY: the CPU has AVX-512F; `rows` query rows of hd values exist from row 16*half
+            // (checked above; no read when rows == 0); qt holds hd rows of NR.
+            unsafe {
+                super::gemm::avx512::transpose_rows(q.as_ptr().add(16 * half * ld), ld, rows, hd, qt.as_mut_ptr().add(16 * half), NR, 16, scale)
+            };
+        }
+        return;
+    }
+    for j in 0..NR {
+        for d in 0..hd {
+            qt[d * NR + j] = if j < nt { q[j * ld + d] * scale } else { 0.0 };
+        }
+    }
+}
+
+/// Writes the O^T tile (`[>= hd][NR]`) to `nt` output rows at `out` (row stride `ld`):
+/// `out[j][d] = ot[d][j] * inv[j]`.
+///
+/// # Safety
+/// `out + j * ld` has `hd` writable floats for every `j < nt`.
+unsafe fn unpack_ot(ot: &[f32], hd: usize, nt: usize, inv: &[f32; NR], out: *mut f32, ld: usize) {
+    #[cfg(target_arch = "x86_64")]
+    if super::avx512() {
+        // SAFETY: the CPU has AVX-512F; forwarded.
+        unsafe { avx512::unpack_ot(ot, hd, nt, inv, out, ld) };
+        return;
+    }
+    for j in 0..nt {
+        for d in 0..hd {
+            // SAFETY: forwarded.
+            unsafe { *out.add(j * ld + d) = ot[d * NR + j] * inv[j] };
         }
     }
 }
@@ -298,8 +313,36 @@ fn softmax_columns(st: &mut [f32], sums: &mut [f32; NR]) {
 mod avx512 {
     use std::arch::x86_64::*;
 
+    use super::super::gemm::avx512::transpose16;
     use super::super::math::avx512 as vm;
     use super::NR;
+
+    /// [`super::unpack_ot`] in 16 x 16 register transposes.
+    ///
+    /// # Safety
+    /// The CPU must have AVX-512F; as [`super::unpack_ot`], and `ot` holds `hd.next_multiple_of(16)` rows
+    /// of NR (it holds `vp * MR >= hd` rows; the rows between are read but not stored).
+    #[target_feature(enable = "avx512f")]
+    pub unsafe fn unpack_ot(ot: &[f32], hd: usize, nt: usize, inv: &[f32; NR], out: *mut f32, ld: usize) {
+        let rows_avail = ot.len() / NR;
+        for j0 in (0..nt).step_by(16) {
+            for d0 in (0..hd).step_by(16) {
+                let dw = 16.min(hd - d0);
+                let mut r = [_mm512_setzero_ps(); 16];
+                for (i, row) in r.iter_mut().enumerate().take(dw.min(rows_avail - d0)) {
+                    // SAFETY: row d0 + i < rows_avail of ot, columns j0..j0 + 16 <= NR.
+                    *row = unsafe { _mm512_loadu_ps(ot.as_ptr().add((d0 + i) * NR + j0)) };
+                }
+                let c = transpose16(r);
+                let m = vm::tail_mask(dw % 16) | if dw == 16 { 0xFFFF } else { 0 };
+                for (j, col) in c.iter().enumerate().take(16.min(nt - j0)) {
+                    let v = _mm512_mul_ps(*col, _mm512_set1_ps(inv[j0 + j]));
+                    // SAFETY: output row j0 + j < nt, columns d0..d0 + dw <= hd.
+                    unsafe { _mm512_mask_storeu_ps(out.add((j0 + j) * ld + d0), m, v) };
+                }
+            }
+        }
+    }
 
     /// # Safety
     /// The CPU must have AVX-512F; `st` holds whole rows of `NR` (= 32) values.

@@ -24,11 +24,12 @@ use super::math::{self, Act};
 pub const MR: usize = 14;
 /// Columns of a micro-tile (two 16-lane vectors).
 pub const NR: usize = 32;
-/// Reduction slice per micro-kernel call: an `NR`-wide B slice of `KC` rows is
-/// 32 KiB, so it stays in a 48 KiB L1 while A panels stream past it from L2.
-pub const KC: usize = 512;
-/// Rows of A packed at once (an `MC x KC` block, 0.5 MiB, stays in L2).
-pub const MC: usize = 504;
+/// Reduction slice per micro-kernel call. Long slices mean few passes over C
+/// (each pass reloads the C tiles); the B and A panels stream through L1 with
+/// software prefetch. Measured here against 256 and 512: best on every shape.
+pub const KC: usize = 1024;
+/// Rows of A packed at once: an `MC x KC` block is 1 MiB, half of L2.
+pub const MC: usize = 252;
 
 /// The B operand `[K, N]` in `NR`-wide column panels, each `[K][NR]`
 /// contiguous, the last one zero-padded.
@@ -135,7 +136,7 @@ impl<'a> Epilogue<'a> {
 }
 
 /// Where a micro-kernel stores its tile.
-struct TileOut<'e> {
+pub(crate) struct TileOut<'e> {
     c: *mut f32,
     ldc: usize,
     rows: usize,
@@ -166,21 +167,30 @@ fn epilogue_scalar(e: &Epilogue, row: usize, col: usize, mut x: f32) -> f32 {
 
 /// Packs rows `r0..r0 + rows` and reduction columns `k0..k0 + kc` of `a`
 /// (row stride `lda`) into `MR`-row panels `[kc][MR]`, zero-padding the last.
-fn pack_a(a: &[f32], lda: usize, r0: usize, rows: usize, k0: usize, kc: usize, out: &mut [f32]) {
+pub(crate) fn pack_a(a: &[f32], lda: usize, r0: usize, rows: usize, k0: usize, kc: usize, out: &mut [f32]) {
     let panels = rows.div_ceil(MR);
+    assert!(out.len() >= panels * kc * MR, "pack_a: {} floats for {panels} panels of {kc}", out.len());
+    if rows > 0 && kc > 0 {
+        assert!(a.len() >= (r0 + rows - 1) * lda + k0 + kc, "pack_a: A too short");
+    }
     for p in 0..panels {
         let dst = &mut out[p * kc * MR..][..kc * MR];
         let h = MR.min(rows - p * MR);
+        let src = &a[(r0 + p * MR) * lda + k0..];
+        #[cfg(target_arch = "x86_64")]
+        if super::avx512() {
+            // SAFETY: the CPU has AVX-512F; h rows of kc values from src (stride lda) exist (checked above),
+            // dst holds kc * MR floats.
+            unsafe { avx512::pack_panel(src.as_ptr(), lda, h, kc, dst.as_mut_ptr()) };
+            continue;
+        }
         for i in 0..h {
-            let src = &a[(r0 + p * MR + i) * lda + k0..][..kc];
-            for (kk, &v) in src.iter().enumerate() {
+            for (kk, &v) in src[i * lda..][..kc].iter().enumerate() {
                 dst[kk * MR + i] = v;
             }
         }
-        if h < MR {
-            for kk in 0..kc {
-                dst[kk * MR + h..kk * MR + MR].fill(0.0);
-            }
+        for kk in 0..kc {
+            dst[kk * MR + h..kk * MR + MR].fill(0.0);
         }
     }
 }
@@ -220,7 +230,7 @@ unsafe fn kernel_portable(kc: usize, a: *const f32, b: *const f32, t: &TileOut) 
 }
 
 #[cfg(target_arch = "x86_64")]
-mod avx512 {
+pub(crate) mod avx512 {
     use super::super::math::avx512 as vm;
     use super::*;
     use std::arch::x86_64::*;
@@ -265,6 +275,78 @@ mod avx512 {
                 }
             }
             store(&acc, t);
+        }
+    }
+
+    /// The transpose of a 16 x 16 block: `out[j]` is column `j` of the rows `r`.
+    #[inline]
+    #[target_feature(enable = "avx512f")]
+    pub fn transpose16(r: [__m512; 16]) -> [__m512; 16] {
+        let mut t = [_mm512_setzero_ps(); 16];
+        for i in 0..8 {
+            t[2 * i] = _mm512_unpacklo_ps(r[2 * i], r[2 * i + 1]);
+            t[2 * i + 1] = _mm512_unpackhi_ps(r[2 * i], r[2 * i + 1]);
+        }
+        let mut u = [_mm512_setzero_ps(); 16];
+        for i in 0..4 {
+            u[4 * i] = _mm512_shuffle_ps::<0x44>(t[4 * i], t[4 * i + 2]);
+            u[4 * i + 1] = _mm512_shuffle_ps::<0xEE>(t[4 * i], t[4 * i + 2]);
+            u[4 * i + 2] = _mm512_shuffle_ps::<0x44>(t[4 * i + 1], t[4 * i + 3]);
+            u[4 * i + 3] = _mm512_shuffle_ps::<0xEE>(t[4 * i + 1], t[4 * i + 3]);
+        }
+        for j in 0..4 {
+            t[j] = _mm512_shuffle_f32x4::<0x88>(u[j], u[4 + j]);
+            t[4 + j] = _mm512_shuffle_f32x4::<0xDD>(u[j], u[4 + j]);
+            t[8 + j] = _mm512_shuffle_f32x4::<0x88>(u[8 + j], u[12 + j]);
+            t[12 + j] = _mm512_shuffle_f32x4::<0xDD>(u[8 + j], u[12 + j]);
+        }
+        for j in 0..8 {
+            u[j] = _mm512_shuffle_f32x4::<0x88>(t[j], t[8 + j]);
+            u[8 + j] = _mm512_shuffle_f32x4::<0xDD>(t[j], t[8 + j]);
+        }
+        u
+    }
+
+    /// One A panel: `h <= MR` rows of `kc` values (row stride `lda`) into `[kc][MR]`,
+    /// rows past `h` zero; 16 reduction steps at a time through a register transpose.
+    ///
+    /// # Safety
+    /// The CPU must have AVX-512F; `src` has `h` rows of `kc` readable values; `dst` holds `kc * MR` floats.
+    #[target_feature(enable = "avx512f")]
+    pub unsafe fn pack_panel(src: *const f32, lda: usize, h: usize, kc: usize, dst: *mut f32) {
+        const { assert!(MR <= 16) };
+        // SAFETY: forwarded.
+        unsafe { transpose_rows(src, lda, h, kc, dst, MR, MR, 1.0) }
+    }
+
+    /// `h <= 16` rows of `kc` values (row stride `lda`), times `scale`, transposed:
+    /// column `k` (the rows' values at `k`, zero past `h`) goes to `dst + k * stride`,
+    /// its first `width <= 16` lanes. The packing of A panels and of attention's Q^T tiles.
+    ///
+    /// # Safety
+    /// The CPU must have AVX-512F; `src` has `h` rows of `kc` readable values; `dst + k * stride`
+    /// has `width` writable floats for every `k < kc`.
+    #[allow(clippy::too_many_arguments)]
+    #[target_feature(enable = "avx512f")]
+    pub unsafe fn transpose_rows(src: *const f32, lda: usize, h: usize, kc: usize, dst: *mut f32, stride: usize, width: usize, scale: f32) {
+        let store_mask: __mmask16 = vm::tail_mask(width % 16) | if width == 16 { 0xFFFF } else { 0 };
+        let sv = _mm512_set1_ps(scale);
+        let mut k0 = 0;
+        while k0 < kc {
+            let w = 16.min(kc - k0);
+            let m = vm::tail_mask(w % 16) | if w == 16 { 0xFFFF } else { 0 };
+            let mut r = [_mm512_setzero_ps(); 16];
+            for (i, row) in r.iter_mut().enumerate().take(h) {
+                // SAFETY: row i has kc values; the mask keeps the load inside them.
+                *row = unsafe { _mm512_maskz_loadu_ps(m, src.add(i * lda + k0)) };
+            }
+            let c = transpose16(r);
+            for (j, col) in c.iter().enumerate().take(w) {
+                let v = if scale == 1.0 { *col } else { _mm512_mul_ps(*col, sv) };
+                // SAFETY: reduction step k0 + j < kc owns dst[(k0 + j) * stride..][..width].
+                unsafe { _mm512_mask_storeu_ps(dst.add((k0 + j) * stride), store_mask, v) };
+            }
+            k0 += 16;
         }
     }
 
@@ -612,6 +694,25 @@ mod tests {
         let mut c = vec![0.0; 6];
         gemm(&[], 0, 2, &b, &mut c, 3, &Epilogue::bias(Some(&bias)));
         assert_eq!(c, [1.0, 2.0, 3.0, 1.0, 2.0, 3.0]);
+    }
+
+    #[test]
+    fn packing_a_matches_its_definition() {
+        for &(rows, kc, lda) in &[(1, 1, 1), (14, 16, 16), (13, 17, 20), (29, 33, 40), (5, 300, 301)] {
+            let a = rand(rows * lda + 3, 11);
+            let panels = rows.div_ceil(MR);
+            let mut out = vec![f32::NAN; panels * kc * MR];
+            pack_a(&a, lda, 0, rows, 0, kc, &mut out);
+            for p in 0..panels {
+                for kk in 0..kc {
+                    for i in 0..MR {
+                        let r = p * MR + i;
+                        let want = if r < rows { a[r * lda + kk] } else { 0.0 };
+                        assert_eq!(out[(p * kc + kk) * MR + i], want, "rows {rows} kc {kc}: panel {p} k {kk} row {i}");
+                    }
+                }
+            }
+        }
     }
 
     #[test]

@@ -29,18 +29,23 @@ const LOG2E: f32 = std::f32::consts::LOG2_E;
 // ln 2 split so that `n * LN2_HI` is exact for the |n| <= 150 that occur.
 const LN2_HI: f32 = 0.693_359_4;
 const LN2_LO: f32 = -2.121_944_4e-4;
-// Below this exp underflows to 0 (2^-150 rounds to zero), so -inf and masked scores give exactly 0.
-const EXP_LO: f32 = -104.0;
+// Below this exp(x) is subnormal (< f32::MIN_POSITIVE); it is returned as exactly 0 instead.
+// Subnormal results would cost a microcode assist of ~100 cycles each (GELU of large
+// negative inputs computes exp(-x^2)), and -inf (masked scores) gives exactly 0.
+const EXP_LO: f32 = -87.336_54;
 const EXP_HI: f32 = 88.722_83;
 const EXP_P: [f32; 6] = [1.987_569_2e-4, 1.398_2e-3, 8.333_452e-3, 4.166_579_6e-2, 0.166_666_65, 0.5];
 const ERF_P: f32 = 0.327_591_1;
 const ERF_A: [f32; 5] = [1.061_405_4, -1.453_152_1, 1.421_413_8, -0.284_496_74, 0.254_829_6];
 const SQRT1_2: f32 = std::f32::consts::FRAC_1_SQRT_2;
 
-/// `exp(x)`, scalar twin of the vector version.
+/// `exp(x)`, scalar twin of the vector version (0 below `EXP_LO`: no subnormals).
 #[inline]
 pub fn exp(x: f32) -> f32 {
-    let x = x.clamp(EXP_LO, EXP_HI);
+    if x < EXP_LO {
+        return 0.0;
+    }
+    let x = x.min(EXP_HI);
     let n = (x * LOG2E).round_ties_even();
     let r = n.mul_add(-LN2_LO, n.mul_add(-LN2_HI, x));
     let mut p = EXP_P[0];
@@ -112,7 +117,7 @@ pub fn act_slice_par(a: Act, xs: &mut [f32]) {
 }
 
 #[cfg(target_arch = "x86_64")]
-pub(crate) mod avx512 {
+pub mod avx512 {
     //! 16-lane versions. Every function needs AVX-512F; they are inlined into
     //! kernels compiled with that feature.
     use super::*;
@@ -122,6 +127,7 @@ pub(crate) mod avx512 {
     #[inline]
     #[target_feature(enable = "avx512f")]
     pub fn exp(x: __m512) -> __m512 {
+        let tiny = _mm512_cmp_ps_mask::<_CMP_LT_OQ>(x, _mm512_set1_ps(EXP_LO));
         let x = _mm512_min_ps(_mm512_max_ps(x, _mm512_set1_ps(EXP_LO)), _mm512_set1_ps(EXP_HI));
         let n = _mm512_roundscale_ps::<{ _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC }>(_mm512_mul_ps(x, _mm512_set1_ps(LOG2E)));
         let r = _mm512_fnmadd_ps(n, _mm512_set1_ps(LN2_HI), x);
@@ -133,8 +139,17 @@ pub(crate) mod avx512 {
         p = _mm512_fmadd_ps(p, r, _mm512_set1_ps(EXP_P[4]));
         p = _mm512_fmadd_ps(p, r, _mm512_set1_ps(EXP_P[5]));
         let y = _mm512_add_ps(_mm512_fmadd_ps(_mm512_mul_ps(p, r), r, r), _mm512_set1_ps(1.0));
-        // vscalefps: y * 2^n with correct underflow to 0.
-        _mm512_scalef_ps(y, n)
+        // vscalefps: y * 2^n; lanes below EXP_LO are 0.
+        _mm512_mask_mov_ps(_mm512_scalef_ps(y, n), tiny, _mm512_setzero_ps())
+    }
+
+    /// `1 / d` from `vrcp14ps` and one Newton step (about 1 ulp; a division
+    /// issues only every ~10 cycles, and GELU needs one per element).
+    #[inline]
+    #[target_feature(enable = "avx512f")]
+    fn recip(d: __m512) -> __m512 {
+        let r = _mm512_rcp14_ps(d);
+        _mm512_mul_ps(r, _mm512_fnmadd_ps(d, r, _mm512_set1_ps(2.0)))
     }
 
     /// `erf` on 16 lanes.
@@ -144,7 +159,7 @@ pub(crate) mod avx512 {
         let sign = _mm512_castsi512_ps(_mm512_and_si512(_mm512_castps_si512(x), _mm512_set1_epi32(i32::MIN)));
         let ax = _mm512_abs_ps(x);
         let one = _mm512_set1_ps(1.0);
-        let t = _mm512_div_ps(one, _mm512_fmadd_ps(_mm512_set1_ps(ERF_P), ax, one));
+        let t = recip(_mm512_fmadd_ps(_mm512_set1_ps(ERF_P), ax, one));
         let mut r = _mm512_set1_ps(ERF_A[0]);
         r = _mm512_fmadd_ps(r, t, _mm512_set1_ps(ERF_A[1]));
         r = _mm512_fmadd_ps(r, t, _mm512_set1_ps(ERF_A[2]));
@@ -159,8 +174,7 @@ pub(crate) mod avx512 {
     #[inline]
     #[target_feature(enable = "avx512f")]
     fn sigmoid(x: __m512) -> __m512 {
-        let one = _mm512_set1_ps(1.0);
-        _mm512_div_ps(one, _mm512_add_ps(one, exp(_mm512_sub_ps(_mm512_setzero_ps(), x))))
+        recip(_mm512_add_ps(_mm512_set1_ps(1.0), exp(_mm512_sub_ps(_mm512_setzero_ps(), x))))
     }
 
     /// The activation on 16 lanes.
@@ -186,10 +200,7 @@ pub(crate) mod avx512 {
             }
             Act::QuickGelu => _mm512_mul_ps(x, sigmoid(_mm512_mul_ps(x, _mm512_set1_ps(1.702)))),
             Act::Relu => _mm512_max_ps(x, _mm512_setzero_ps()),
-            Act::Silu => {
-                let one = _mm512_set1_ps(1.0);
-                _mm512_div_ps(x, _mm512_add_ps(one, exp(_mm512_sub_ps(_mm512_setzero_ps(), x))))
-            }
+            Act::Silu => _mm512_mul_ps(x, sigmoid(x)),
         }
     }
 
@@ -260,14 +271,15 @@ mod tests {
             let want = (x as f64).exp();
             let got = exp(x) as f64;
             if want < f32::MIN_POSITIVE as f64 {
-                assert!(got < 2.0 * f32::MIN_POSITIVE as f64, "exp({x}) = {got}, want {want}");
+                assert_eq!(got, 0.0, "exp({x}): subnormal results are flushed");
                 continue;
             }
             let ulp = (want as f32).to_bits().abs_diff((got as f32).to_bits());
             assert!(ulp <= 2, "exp({x}): {got} vs {want} ({ulp} ulp)");
         }
         assert_eq!(exp(f32::NEG_INFINITY), 0.0);
-        assert_eq!(exp(-104.0), 0.0);
+        assert_eq!(exp(-88.0), 0.0);
+        assert!(exp(-87.3) >= f32::MIN_POSITIVE);
     }
 
     #[test]
