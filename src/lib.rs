@@ -10,11 +10,13 @@ pub mod bench;
 pub mod checkpoint;
 pub mod device;
 pub mod error;
+pub mod eval;
 pub mod infer;
 pub mod models;
 pub mod nn;
 pub mod pipeline;
 pub mod runtime;
 pub mod serve;
+pub mod train;
 
 pub use error::{Error, Result};

@@ -187,6 +187,27 @@ enum Command {
         #[command(flatten)]
         policy: PolicyArgs,
     },
+    /// Extract per-step boxes and object embeddings of a demonstration dataset (resumable).
+    Extract {
+        #[command(flatten)]
+        args: lastmeter::train::cli::ExtractArgs,
+        #[command(flatten)]
+        compute: ComputeArgs,
+    },
+    /// Train the score decoder on extracted embeddings (behavioural cloning, as the reference).
+    Train {
+        #[command(flatten)]
+        args: lastmeter::train::cli::TrainArgs,
+        #[command(flatten)]
+        compute: ComputeArgs,
+    },
+    /// Accuracy, per-head accuracy and confusion matrices of a decoder checkpoint on embeddings.
+    Validate {
+        #[command(flatten)]
+        args: lastmeter::train::cli::ValidateArgs,
+        #[command(flatten)]
+        compute: ComputeArgs,
+    },
 }
 
 /// Whether `dir` holds the four checkpoints of a weights directory.
@@ -224,6 +245,16 @@ fn one_step(
 
 fn run(cli: Cli) -> lastmeter::Result<()> {
     match cli.command {
+        Command::Extract { args, compute } => lastmeter::train::cli::extract(&args, &compute.init()?),
+        Command::Train { args, compute } => {
+            if lastmeter::train::cli::train(&args, &compute.init()?)? {
+                Ok(())
+            } else {
+                // Interrupted: the state is written; exit as a SIGINT-ended process does.
+                std::process::exit(130)
+            }
+        }
+        Command::Validate { args, compute } => lastmeter::train::cli::validate(&args, &compute.init()?),
         Command::Infer { model, checkpoint, inputs, output, compute } => {
             let device = compute.init()?;
             let outputs = lastmeter::infer::run(model, &checkpoint, &inputs, &output, &device)?;

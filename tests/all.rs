@@ -12,3 +12,4 @@ mod object_embedding;
 mod owlv2;
 mod sam2;
 mod serve;
+mod train;

@@ -11,6 +11,7 @@ saved with save_pretrained, plus the forward inputs and the expected outputs.
     python tools/make_fixtures.py --model owlv2 --full DIR   # full-size OWLv2 case
     python tools/make_fixtures.py --model e2e      # end-to-end step fixture (tests/fixtures/e2e)
     python tools/make_fixtures.py --model pil_resize   # Pillow's view resize on the committed photographs
+    python tools/make_fixtures.py --model train    # training loop, scheduler, .pt reader (tests/fixtures/train)
 """
 
 import argparse
@@ -19,7 +20,7 @@ import sys
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
-from fixtures import decoder, dinov2, e2e, interpolate, object_embedding, owlv2, pil_resize, sam2  # noqa: E402
+from fixtures import decoder, dinov2, e2e, interpolate, object_embedding, owlv2, pil_resize, sam2, train  # noqa: E402
 
 MODELS = {
     "decoder": decoder,
@@ -30,6 +31,7 @@ MODELS = {
     "owlv2": owlv2,
     "pil_resize": pil_resize,
     "sam2": sam2,
+    "train": train,
 }
 ROOT = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "tests", "fixtures")
 

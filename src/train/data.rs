@@ -1,0 +1,158 @@
+//! Training data in memory: the embedding side of the decoder computed once
+//! per step ([`model::tokens`]: `[T, C]` = 256 KiB per step at the released
+//! size, a quarter of the embedding), and batches assembled from the sample list.
+//!
+//! The embeddings themselves stay in their (memory-mapped) files: they are
+//! read once, a chunk of steps at a time, to compute the tokens.
+
+use burn::tensor::{Device, Tensor};
+
+use super::emb::{EmbDir, GoalRef, Rows, Sample};
+use super::model;
+use crate::checkpoint::{to_device, to_host};
+use crate::error::{Error, Result};
+
+/// Steps converted per forward when computing tokens (bounds the memory of one chunk).
+const CHUNK: usize = 32;
+
+/// Tokens of one dataset: the goal's and each trajectory's steps'.
+#[derive(Debug, Clone)]
+pub struct DatasetTokens {
+    /// `[T * C]`.
+    pub goal: Vec<f32>,
+    /// Per trajectory `[S * T * C]`.
+    pub trajectories: Vec<Vec<f32>>,
+}
+
+/// Datasets with their tokens.
+#[derive(Debug)]
+pub struct Prepared {
+    /// The datasets (boxes, labels; embeddings mapped).
+    pub datasets: Vec<EmbDir>,
+    /// Their tokens.
+    pub tokens: Vec<DatasetTokens>,
+    /// Tokens per step (pool²).
+    pub t: usize,
+    /// Channels.
+    pub c: usize,
+}
+
+fn host(t: Tensor<3>) -> Result<Vec<f32>> {
+    Ok(to_host(t)?.to_f32().expect("f32"))
+}
+
+/// Tokens of `n` embeddings `[n, C, H, W]` given row by row.
+fn tokens_of(rows: impl Iterator<Item = Vec<f32>>, shape: [usize; 3], pool: usize, device: &Device) -> Result<Vec<f32>> {
+    let [c, h, w] = shape;
+    let mut out = Vec::new();
+    let mut chunk: Vec<f32> = Vec::with_capacity(CHUNK * c * h * w);
+    let mut n = 0;
+    let flush = |chunk: &mut Vec<f32>, n: &mut usize, out: &mut Vec<f32>| -> Result<()> {
+        if *n > 0 {
+            let x = to_device(std::mem::take(chunk), [*n, c, h, w], device);
+            out.extend(host(model::tokens(x, pool))?);
+            *n = 0;
+        }
+        Ok(())
+    };
+    for r in rows {
+        chunk.extend(r);
+        n += 1;
+        if n == CHUNK {
+            flush(&mut chunk, &mut n, &mut out)?;
+        }
+    }
+    flush(&mut chunk, &mut n, &mut out)?;
+    Ok(out)
+}
+
+impl Prepared {
+    /// Computes the tokens of every step of `datasets` (all with the same embedding shape);
+    /// `progress` is called with the number of steps done after each trajectory.
+    pub fn new(datasets: Vec<EmbDir>, pool: usize, device: &Device, mut progress: impl FnMut(usize)) -> Result<Self> {
+        let shape = datasets.first().ok_or_else(|| Error::Input("no datasets".into()))?.embedding_shape;
+        for d in &datasets {
+            if d.embedding_shape != shape {
+                return Err(Error::Input(format!(
+                    "{}: embeddings {:?}, but {} has {:?}: all datasets must have one [C, H, W]",
+                    d.root.display(),
+                    d.embedding_shape,
+                    datasets[0].root.display(),
+                    shape
+                )));
+            }
+        }
+        let mut tokens = Vec::with_capacity(datasets.len());
+        for d in &datasets {
+            let goal = tokens_of(std::iter::once(d.goal_embedding.clone()), shape, pool, device)?;
+            let mut trajectories = Vec::with_capacity(d.trajectories.len());
+            for traj in &d.trajectories {
+                trajectories.push(tokens_of((0..traj.steps()).map(|i| traj.embeddings.row(i)), shape, pool, device)?);
+                progress(traj.steps());
+            }
+            tokens.push(DatasetTokens { goal, trajectories });
+        }
+        // The raw embeddings are not needed any more: unmap them, so that the
+        // pages read stop counting in this process's memory.
+        let mut datasets = datasets;
+        for d in &mut datasets {
+            for traj in &mut d.trajectories {
+                traj.embeddings = Rows::from_f32(Vec::new(), 0, traj.embeddings.len());
+            }
+        }
+        Ok(Prepared { datasets, tokens, t: pool * pool, c: shape[0] })
+    }
+
+    /// Host data of the samples `idx` of `samples`.
+    pub fn batch(&self, samples: &[Sample], idx: &[u32]) -> Batch {
+        let tc = self.t * self.c;
+        let n = idx.len();
+        let mut b = Batch { n, boxes: Vec::with_capacity(n * 8), current: Vec::with_capacity(n * tc), goal: Vec::with_capacity(n * tc), labels: Vec::with_capacity(n) };
+        for &i in idx {
+            let s = samples[i as usize];
+            let ds = &self.datasets[s.dataset as usize];
+            let tok = &self.tokens[s.dataset as usize];
+            let traj = &ds.trajectories[s.trajectory as usize];
+            let ttok = &tok.trajectories[s.trajectory as usize];
+            let t = s.step as usize;
+            b.boxes.extend_from_slice(&traj.boxes[t]);
+            match s.goal {
+                GoalRef::Step(g) => b.boxes.extend_from_slice(&traj.boxes[g as usize]),
+                GoalRef::Real => b.boxes.extend_from_slice(&ds.goal_box),
+            }
+            b.current.extend_from_slice(&ttok[t * tc..(t + 1) * tc]);
+            match s.goal {
+                GoalRef::Step(g) => b.goal.extend_from_slice(&ttok[g as usize * tc..(g as usize + 1) * tc]),
+                GoalRef::Real => b.goal.extend_from_slice(&tok.goal),
+            }
+            b.labels.push(traj.actions[t]);
+        }
+        b
+    }
+}
+
+/// One batch on the host.
+#[derive(Debug, Clone)]
+pub struct Batch {
+    /// Samples.
+    pub n: usize,
+    /// `[n, 8]`: current box, goal box.
+    pub boxes: Vec<f32>,
+    /// `[n, T, C]` current tokens.
+    pub current: Vec<f32>,
+    /// `[n, T, C]` goal tokens.
+    pub goal: Vec<f32>,
+    /// `[n]` labels.
+    pub labels: Vec<[u8; 3]>,
+}
+
+impl Batch {
+    /// The decoder's inputs on `device`: boxes `[n, 8]` and flattened score matrices `[n, T²]`
+    /// (the score matrix depends on no weight, so it is computed outside autodiff).
+    pub fn inputs(&self, t: usize, c: usize, device: &Device) -> (Tensor<2>, Tensor<2>) {
+        let boxes = to_device(self.boxes.clone(), [self.n, 8], device);
+        let cur = to_device(self.current.clone(), [self.n, t, c], device);
+        let goal = to_device(self.goal.clone(), [self.n, t, c], device);
+        (boxes, model::scores(cur, goal))
+    }
+}

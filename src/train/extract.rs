@@ -1,0 +1,260 @@
+//! `lastmeter extract DATASET --weights W --out EMB`: the reference's
+//! `training/extract_embeddings.py`, through the same [`Policy`] as `lastmeter step`.
+//!
+//! DATASET (SPEC.md §3): `target_object.txt`, `Goal_Images/{0..3}.jpg`,
+//! `NNN/SS/{0..3}.jpg`, `NNN/actions.csv`. EMB gets `target_object.txt`,
+//! `goal.safetensors` + `goal.jpg` (the goal once: `Policy::set_goal`), and
+//! per trajectory `NNN/steps.safetensors` (`boxes` `[S, 4]`, `embeddings`
+//! `[S, C, 16, 16]`, f32), `NNN/SS.jpg` (masked panorama per step) and
+//! `NNN/actions.csv`. Each step is `Policy::step` on its views: detection,
+//! segmentation, DINOv2 on the views the mask touches, object embedding.
+//!
+//! The whole dataset is checked before any model runs (views present, label
+//! count = step count, labels in {0, 1, 2}). Every file is written to a
+//! temporary name and renamed; `actions.csv` is written last, so a trajectory
+//! whose `actions.csv` and `steps.safetensors` exist and agree is complete and
+//! is skipped when the command runs again (resume).
+//!
+//! Steps where nothing was detected: the reference keeps them, with a zero box
+//! and a zero embedding (its `OwlV2Sam2` returns an empty mask). Here such a
+//! step is an error by default (it usually means a wrong prompt or a bad
+//! photograph); `--skip-undetected` drops it (and its label) with a log line,
+//! `--keep-undetected` keeps it as the reference does.
+
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use image::Rgb;
+use serde_json::json;
+
+use super::emb::{self, ACTIONS_FILE, EmbDir, GOAL_FILE, PROMPT_FILE, STEPS_FILE};
+use super::write_atomic;
+use crate::checkpoint::to_host;
+use crate::error::{Error, Result};
+use crate::pipeline::debug::render;
+use crate::pipeline::views::{NUM_VIEWS, view_path};
+use crate::pipeline::{Policy, PolicyConfig, ViewSet};
+
+/// What to do with a step where nothing was detected.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum Undetected {
+    /// Stop with an error naming the trajectory and step (the default).
+    #[default]
+    Error,
+    /// Drop the step and its label, with a log line.
+    Skip,
+    /// Keep it with a zero box and a zero embedding (the reference's behaviour).
+    Keep,
+}
+
+/// Options of `lastmeter extract`.
+#[derive(Debug, Clone)]
+pub struct ExtractOptions {
+    /// The dataset directory.
+    pub dataset: PathBuf,
+    /// The weights directory (`dinov2/`, `owlv2/`, `sam2/`, `decoder/`).
+    pub weights: PathBuf,
+    /// The embeddings directory to write.
+    pub out: PathBuf,
+    /// Steps where nothing was detected.
+    pub undetected: Undetected,
+    /// The policy's rules (detection threshold, view skipping).
+    pub policy: PolicyConfig,
+    /// Draw a progress bar (on a terminal).
+    pub progress: bool,
+}
+
+/// One trajectory of the dataset, checked.
+struct TrajectoryPlan {
+    name: String,
+    steps: Vec<String>,
+    actions: Vec<[u8; 3]>,
+}
+
+/// What a run did.
+#[derive(Debug, Clone, Default)]
+pub struct ExtractSummary {
+    /// Trajectories extracted now.
+    pub extracted: usize,
+    /// Trajectories already complete in EMB (skipped).
+    pub resumed: usize,
+    /// Steps extracted now.
+    pub steps: usize,
+    /// `(trajectory, step)` where nothing was detected.
+    pub undetected: Vec<(String, String)>,
+    /// Seconds.
+    pub seconds: f64,
+}
+
+impl ExtractSummary {
+    /// The JSON the command prints.
+    pub fn to_json(&self, out: &Path) -> serde_json::Value {
+        json!({
+            "out": out.display().to_string(),
+            "trajectories_extracted": self.extracted,
+            "trajectories_already_done": self.resumed,
+            "steps_extracted": self.steps,
+            "undetected": self.undetected.iter().map(|(t, s)| format!("{t}/{s}")).collect::<Vec<_>>(),
+            "seconds": (self.seconds * 1e3).round() / 1e3,
+        })
+    }
+}
+
+/// Checks the dataset layout before anything runs.
+fn plan(dataset: &Path) -> Result<(String, Vec<TrajectoryPlan>)> {
+    let prompt_path = dataset.join(PROMPT_FILE);
+    let prompt = std::fs::read_to_string(&prompt_path).map_err(|e| Error::io(&prompt_path, e))?.trim().to_string();
+    let goal = dataset.join("Goal_Images");
+    for i in 0..NUM_VIEWS {
+        view_path(&goal, i).map_err(|e| Error::Input(format!("goal: {e}")))?;
+    }
+    let mut plans = Vec::new();
+    for name in emb::digit_dirs(dataset)? {
+        let dir = dataset.join(&name);
+        let steps = emb::digit_dirs(&dir)?;
+        for s in &steps {
+            for i in 0..NUM_VIEWS {
+                view_path(&dir.join(s), i).map_err(|e| Error::Input(format!("trajectory {name}, step {s}: {e}")))?;
+            }
+        }
+        let apath = dir.join(ACTIONS_FILE);
+        let actions = emb::read_actions(&apath).map_err(|e| Error::Input(format!("trajectory {name}: {e}")))?;
+        if actions.len() != steps.len() {
+            return Err(Error::Input(format!(
+                "trajectory {name}: {} has {} lines but the trajectory has {} step directories ({})",
+                apath.display(),
+                actions.len(),
+                steps.len(),
+                steps.join(", ")
+            )));
+        }
+        plans.push(TrajectoryPlan { name, steps, actions });
+    }
+    if plans.is_empty() {
+        return Err(Error::Input(format!("{}: no trajectories (all-digit subdirectories NNN/)", dataset.display())));
+    }
+    Ok((prompt, plans))
+}
+
+fn jpeg(path: &Path, img: &image::RgbImage) -> Result<()> {
+    let mut bytes = Vec::new();
+    image::codecs::jpeg::JpegEncoder::new_with_quality(&mut bytes, 85)
+        .encode_image(img)
+        .map_err(|e| Error::Input(format!("{}: cannot encode JPEG: {e}", path.display())))?;
+    write_atomic(path, &bytes)
+}
+
+const OWN: Rgb<u8> = Rgb([0, 220, 0]);
+const OTHER: Rgb<u8> = Rgb([230, 30, 30]);
+
+/// Whether EMB already holds this trajectory complete: `actions.csv` (written
+/// last) and `steps.safetensors` present, loadable and of one step count.
+fn complete(out: &Path, name: &str, channels: usize) -> bool {
+    let dir = out.join(name);
+    let (Ok(actions), true) = (emb::read_actions(&dir.join(ACTIONS_FILE)), dir.join(STEPS_FILE).exists()) else {
+        return false;
+    };
+    match crate::checkpoint::TensorFile::open(dir.join(STEPS_FILE)) {
+        Ok(f) => {
+            let (b, e) = (f.shape_of("boxes"), f.shape_of("embeddings"));
+            matches!((b, e), (Some([s, 4]), Some([s2, c, _, _])) if *s == actions.len() && s2 == s && *c == channels)
+        }
+        Err(_) => false,
+    }
+}
+
+/// Runs the extraction; see the module documentation.
+pub fn extract(opts: &ExtractOptions, device: &burn::tensor::Device) -> Result<ExtractSummary> {
+    let started = Instant::now();
+    let (prompt, plans) = plan(&opts.dataset)?;
+    std::fs::create_dir_all(&opts.out).map_err(|e| Error::io(&opts.out, e))?;
+    let mut policy = Policy::load(&opts.weights, device, opts.policy)?;
+    let channels = policy.models().decoder.config.embed_dim;
+
+    let goal_views = ViewSet::from_dir(opts.dataset.join("Goal_Images")).map_err(|e| Error::Input(format!("goal: {e}")))?;
+    let goal = policy.set_goal(&goal_views, &prompt)?;
+    let gobs = goal.observation.clone();
+    if gobs.detection.is_none() {
+        match opts.undetected {
+            Undetected::Keep => eprintln!("extract: goal: nothing detected for {prompt:?}; kept with a zero box and embedding (--keep-undetected)"),
+            _ => {
+                return Err(Error::Input(format!(
+                    "goal ({}): nothing detected for {prompt:?}; check the prompt in {PROMPT_FILE} (--keep-undetected keeps it as the reference does)",
+                    opts.dataset.join("Goal_Images").display()
+                )));
+            }
+        }
+    }
+    let goal_box = gobs.box_or_zeros();
+    let goal_emb = to_host(gobs.object.embedding.clone())?;
+    let goal_file = opts.out.join(GOAL_FILE);
+    write_atomic(&opts.out.join(PROMPT_FILE), format!("{prompt}\n").as_bytes())?;
+    let ge = goal_emb.to_f32().expect("f32");
+    emb::write_f32_tensors(&goal_file, &[("goal_box", vec![4], &goal_box[..]), ("goal_embedding", goal_emb.shape.clone(), &ge[..])])?;
+    jpeg(&opts.out.join("goal.jpg"), &render(&goal_views, &gobs, OTHER, [0.0; 4], OWN))?;
+
+    let total: usize = plans.iter().map(|p| p.steps.len()).sum();
+    let pb = if opts.progress { indicatif::ProgressBar::new(total as u64) } else { indicatif::ProgressBar::hidden() };
+    pb.set_style(indicatif::ProgressStyle::with_template("extract [{bar:30}] {pos}/{len} steps {msg} ETA {eta}").expect("template").progress_chars("=> "));
+    let say = |msg: String| if pb.is_hidden() { eprintln!("{msg}") } else { pb.println(msg) };
+    let mut summary = ExtractSummary::default();
+    for p in &plans {
+        if complete(&opts.out, &p.name, channels) {
+            summary.resumed += 1;
+            pb.inc(p.steps.len() as u64);
+            continue;
+        }
+        pb.set_message(format!("trajectory {}", p.name));
+        let out_dir = opts.out.join(&p.name);
+        std::fs::create_dir_all(&out_dir).map_err(|e| Error::io(&out_dir, e))?;
+        let (mut boxes, mut embeddings, mut actions) = (Vec::new(), Vec::new(), Vec::new());
+        let mut shape = None;
+        for (s, action) in p.steps.iter().zip(&p.actions) {
+            let at = |e: Error| Error::Input(format!("trajectory {}, step {s}: {e}", p.name));
+            let views = ViewSet::from_dir(opts.dataset.join(&p.name).join(s)).map_err(at)?;
+            policy.reset();
+            let outcome = policy.step(&views).map_err(at)?;
+            let obs = &outcome.current;
+            if obs.detection.is_none() {
+                summary.undetected.push((p.name.clone(), s.clone()));
+                match opts.undetected {
+                    Undetected::Error => {
+                        return Err(Error::Input(format!(
+                            "trajectory {}, step {s}: nothing detected for {prompt:?} (pass --skip-undetected to drop such steps, \
+                             or --keep-undetected to keep them with a zero box and embedding as the reference does)",
+                            p.name
+                        )));
+                    }
+                    Undetected::Skip => {
+                        say(format!("extract: trajectory {}, step {s}: nothing detected; step and label dropped (--skip-undetected)", p.name));
+                        pb.inc(1);
+                        continue;
+                    }
+                    Undetected::Keep => say(format!("extract: trajectory {}, step {s}: nothing detected; kept with zeros (--keep-undetected)", p.name)),
+                }
+            }
+            let e = to_host(obs.object.embedding.clone())?;
+            shape = Some(e.shape.clone());
+            boxes.extend(obs.box_or_zeros());
+            embeddings.extend(e.to_f32().expect("f32"));
+            actions.push(*action);
+            jpeg(&out_dir.join(format!("{s}.jpg")), &render(&views, obs, OWN, goal_box, OTHER))?;
+            summary.steps += 1;
+            pb.inc(1);
+        }
+        let n = actions.len();
+        let eshape = match shape {
+            Some(s) => [vec![n], s].concat(),
+            None => vec![0, channels, 16, 16],
+        };
+        emb::write_f32_tensors(&out_dir.join(STEPS_FILE), &[("boxes", vec![n, 4], &boxes[..]), ("embeddings", eshape, &embeddings[..])])?;
+        let csv: String = actions.iter().map(|a| format!("{} {} {}\n", a[0], a[1], a[2])).collect();
+        write_atomic(&out_dir.join(ACTIONS_FILE), csv.as_bytes())?;
+        summary.extracted += 1;
+    }
+    pb.finish_and_clear();
+    // The result must load as a training set.
+    EmbDir::open(&opts.out)?;
+    summary.seconds = started.elapsed().as_secs_f64();
+    Ok(summary)
+}
