@@ -289,6 +289,12 @@ fn softmax_columns(st: &mut [f32], sums: &mut [f32; NR]) {
         unsafe { avx512::softmax_columns(st, sums) };
         return;
     }
+    #[cfg(target_arch = "x86_64")]
+    if super::avx2() {
+        // SAFETY: the CPU has AVX2 and FMA.
+        unsafe { avx2::softmax_columns(st, sums) };
+        return;
+    }
     let mut max = [f32::NEG_INFINITY; NR];
     for row in st.chunks_exact(NR) {
         for (m, &x) in max.iter_mut().zip(row) {
@@ -378,6 +384,51 @@ mod avx512 {
     }
 }
 
+#[cfg(target_arch = "x86_64")]
+mod avx2 {
+    use std::arch::x86_64::*;
+
+    use super::super::math::avx2 as vm;
+    use super::NR;
+
+    /// [`super::softmax_columns`] on 8 lanes: the 32 columns as 4 vectors.
+    ///
+    /// # Safety
+    /// The CPU must have AVX2 and FMA; `st` holds whole rows of `NR` (= 32) values.
+    #[target_feature(enable = "avx2,fma")]
+    pub unsafe fn softmax_columns(st: &mut [f32], sums: &mut [f32; NR]) {
+        const { assert!(NR == 32) };
+        let rows = st.len() / NR;
+        let p = st.as_mut_ptr();
+        // SAFETY: rows * NR floats from p; sums holds NR.
+        unsafe {
+            let ninf = _mm256_set1_ps(f32::NEG_INFINITY);
+            let mut m = [ninf; 4];
+            for r in 0..rows {
+                for (v, mv) in m.iter_mut().enumerate() {
+                    *mv = _mm256_max_ps(*mv, _mm256_loadu_ps(p.add(r * NR + 8 * v)));
+                }
+            }
+            for mv in &mut m {
+                // An all -inf column (nothing visible) subtracts 0: its exps are exactly 0.
+                *mv = _mm256_andnot_ps(_mm256_cmp_ps::<_CMP_EQ_OQ>(*mv, ninf), *mv);
+            }
+            let mut s = [_mm256_setzero_ps(); 4];
+            for r in 0..rows {
+                for v in 0..4 {
+                    let q = p.add(r * NR + 8 * v);
+                    let e = vm::exp(_mm256_sub_ps(_mm256_loadu_ps(q), m[v]));
+                    _mm256_storeu_ps(q, e);
+                    s[v] = _mm256_add_ps(s[v], e);
+                }
+            }
+            for (v, sv) in s.iter().enumerate() {
+                _mm256_storeu_ps(sums.as_mut_ptr().add(8 * v), *sv);
+            }
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -437,11 +488,9 @@ mod tests {
     }
 
     fn kernels() -> Vec<Kernel> {
-        let mut v = vec![Kernel::Portable];
-        if Kernel::best() != Kernel::Portable {
-            v.push(Kernel::best());
-        }
-        v
+        let k = Kernel::available();
+        eprintln!("kernels on this CPU: {k:?}");
+        k
     }
 
     fn close(got: &[f32], want: &[f32], what: &str) {

@@ -8,9 +8,11 @@
 //! `out = residual + scale * act(acc + bias)`, which is how a transformer block's
 //! bias, GELU, layer scale and residual add cost no extra pass over memory.
 //!
-//! Micro-kernels: AVX-512F (chosen at run time) and a portable one in plain
-//! Rust that the compiler vectorises for whatever the target has. Both see the
-//! same packed layouts, so packing is shared.
+//! Micro-kernels, chosen at run time: AVX-512F (one 14 x 32 tile in 28 zmm
+//! registers), AVX2 + FMA (the same tile as six 5/5/4 x 16 sub-tiles, which fit
+//! the 16 ymm registers: AMD Zen 2/3, older Intel), and a portable one in plain
+//! Rust that the compiler vectorises for whatever the target has. All see the
+//! same packed layouts, so packing and the packed weights are shared.
 
 use std::cell::RefCell;
 use std::mem::MaybeUninit;
@@ -235,12 +237,8 @@ pub(crate) mod avx512 {
     use super::*;
     use std::arch::x86_64::*;
 
-    fn pf_dist() -> usize {
-        static D: std::sync::OnceLock<usize> = std::sync::OnceLock::new();
-        *D.get_or_init(|| std::env::var("LM_PF").ok().and_then(|v| v.parse().ok()).unwrap_or(8))
-    }
-    const PREFETCH_C: bool = true;
-    const PREFETCH_B: bool = true;
+    /// How many k steps ahead the B and A panels are prefetched (measured: 8 beats 4 and 16).
+    const PF_DIST: usize = 8;
 
     /// The AVX-512 micro-kernel: 14 x 32 accumulators (28 of the 32 zmm registers).
     ///
@@ -249,22 +247,19 @@ pub(crate) mod avx512 {
     #[target_feature(enable = "avx512f")]
     pub unsafe fn kernel(kc: usize, a: *const f32, b: *const f32, t: &TileOut) {
         let mut acc = [[_mm512_setzero_ps(); 2]; MR];
-        let pf_dist = pf_dist();
         // SAFETY: every load is inside the packed panels (p < kc).
         unsafe {
-            if PREFETCH_C {
-                for i in 0..t.rows {
-                    _mm_prefetch::<_MM_HINT_T1>(t.c.add(i * t.ldc).cast());
-                    _mm_prefetch::<_MM_HINT_T1>(t.c.add(i * t.ldc + 16).cast());
-                }
+            // C is read (accumulate) or written at the end: start fetching its lines now.
+            for i in 0..t.rows {
+                _mm_prefetch::<_MM_HINT_T1>(t.c.add(i * t.ldc).cast());
+                _mm_prefetch::<_MM_HINT_T1>(t.c.add(i * t.ldc + 16).cast());
             }
             for p in 0..kc {
                 let bp = b.add(p * NR);
-                if PREFETCH_B {
-                    _mm_prefetch::<_MM_HINT_T0>(bp.add(pf_dist * NR).cast());
-                    _mm_prefetch::<_MM_HINT_T0>(bp.add(pf_dist * NR + 16).cast());
-                    _mm_prefetch::<_MM_HINT_T0>(a.add((p + pf_dist) * MR).cast());
-                }
+                // Prefetches past the panel's end are harmless (they never fault).
+                _mm_prefetch::<_MM_HINT_T0>(bp.add(PF_DIST * NR).cast());
+                _mm_prefetch::<_MM_HINT_T0>(bp.add(PF_DIST * NR + 16).cast());
+                _mm_prefetch::<_MM_HINT_T0>(a.add((p + PF_DIST) * MR).cast());
                 let b0 = _mm512_load_ps(bp);
                 let b1 = _mm512_load_ps(bp.add(16));
                 let ap = a.add(p * MR);
@@ -393,6 +388,121 @@ pub(crate) mod avx512 {
     }
 }
 
+#[cfg(target_arch = "x86_64")]
+pub(crate) mod avx2 {
+    use super::super::math::avx2 as vm;
+    use super::*;
+    use std::arch::x86_64::*;
+
+    /// The AVX2 micro-kernel: the `MR x NR` (14 x 32) tile of the shared layouts as
+    /// row groups of 5, 5 and 4 times column halves of 16. A group keeps `2 R`
+    /// accumulators, two B vectors and a broadcast in registers (at most 13 of 16),
+    /// enough independent FMAs (>= 8) to cover their latency, and 2 + R loads per
+    /// 2 R FMAs, so it runs at the FMA units' rate.
+    ///
+    /// # Safety
+    /// As [`kernel_portable`]; the CPU must have AVX2 and FMA.
+    #[target_feature(enable = "avx2,fma")]
+    pub unsafe fn kernel(kc: usize, a: *const f32, b: *const f32, t: &TileOut) {
+        const { assert!(MR == 14 && NR == 32) };
+        for half in 0..2 {
+            if 16 * half >= t.cols {
+                break;
+            }
+            // SAFETY: forwarded; each group reads rows r0..r0 + R of the A panel and one half of the B panel.
+            unsafe {
+                group::<5>(kc, a, b.add(16 * half), t, 0, half);
+                if t.rows > 5 {
+                    group::<5>(kc, a.add(5), b.add(16 * half), t, 5, half);
+                }
+                if t.rows > 10 {
+                    group::<4>(kc, a.add(10), b.add(16 * half), t, 10, half);
+                }
+            }
+        }
+    }
+
+    /// Rows `r0..r0 + R` by columns `16 half..16 half + 16` of the tile.
+    ///
+    /// # Safety
+    /// `a` points at row `r0` of a `[kc][MR]` panel, `b` at column `16 half` of a `[kc][NR]` panel.
+    #[inline]
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn group<const R: usize>(kc: usize, a: *const f32, b: *const f32, t: &TileOut, r0: usize, half: usize) {
+        let mut acc = [[_mm256_setzero_ps(); 2]; R];
+        // SAFETY: p < kc: inside the panels.
+        unsafe {
+            for p in 0..kc {
+                let bp = b.add(p * NR);
+                let b0 = _mm256_load_ps(bp);
+                let b1 = _mm256_load_ps(bp.add(8));
+                let ap = a.add(p * MR);
+                for (i, row) in acc.iter_mut().enumerate() {
+                    let av = _mm256_broadcast_ss(&*ap.add(i));
+                    row[0] = _mm256_fmadd_ps(av, b0, row[0]);
+                    row[1] = _mm256_fmadd_ps(av, b1, row[1]);
+                }
+            }
+            store::<R>(&acc, t, r0, 16 * half);
+        }
+    }
+
+    /// 8 floats, or the lanes of `m` (the rest 0) where the vector is partial: loads never
+    /// leave the tile's columns.
+    #[inline]
+    #[target_feature(enable = "avx2")]
+    unsafe fn load(p: *const f32, full: bool, m: __m256i) -> __m256 {
+        // SAFETY: forwarded to the caller.
+        unsafe { if full { _mm256_loadu_ps(p) } else { _mm256_maskload_ps(p, m) } }
+    }
+
+    /// Stores rows `r0..` and columns `c0..c0 + 16` of the tile (those inside it), with the epilogue.
+    #[inline]
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn store<const R: usize>(acc: &[[__m256; 2]; R], t: &TileOut, r0: usize, c0: usize) {
+        let cols = t.cols - c0;
+        let full = [cols >= 8, cols >= 16];
+        let masks = [vm::tail_mask(cols.min(8)), vm::tail_mask(cols.saturating_sub(8).min(8))];
+        for (i, row) in acc.iter().enumerate().take(t.rows.saturating_sub(r0)) {
+            for v in 0..2 {
+                let off = c0 + 8 * v;
+                if off >= t.cols {
+                    continue;
+                }
+                let (m, f) = (masks[v], full[v]);
+                // SAFETY: rows < t.rows, columns inside the tile's valid region (masked at the edge).
+                unsafe {
+                    let c = t.c.add((r0 + i) * t.ldc + off);
+                    let mut x = row[v];
+                    if t.accumulate {
+                        x = _mm256_add_ps(x, load(c, f, m));
+                    }
+                    if let Some((e, er, ec)) = t.epilogue {
+                        let col = ec + off;
+                        if let Some(b) = e.bias {
+                            x = _mm256_add_ps(x, load(b.as_ptr().add(col), f, m));
+                        }
+                        if let Some(a) = e.act {
+                            x = vm::act(a, x);
+                        }
+                        if let Some(s) = e.scale {
+                            x = _mm256_mul_ps(x, load(s.as_ptr().add(col), f, m));
+                        }
+                        if let Some((r, ld)) = e.residual {
+                            x = _mm256_add_ps(x, load(r.as_ptr().add((er + r0 + i) * ld + col), f, m));
+                        }
+                    }
+                    if f {
+                        _mm256_storeu_ps(c, x);
+                    } else {
+                        _mm256_maskstore_ps(c, m, x);
+                    }
+                }
+            }
+        }
+    }
+}
+
 /// Which micro-kernel runs.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Kernel {
@@ -401,6 +511,9 @@ pub enum Kernel {
     /// AVX-512F.
     #[cfg(target_arch = "x86_64")]
     Avx512,
+    /// AVX2 + FMA.
+    #[cfg(target_arch = "x86_64")]
+    Avx2,
 }
 
 impl Kernel {
@@ -410,7 +523,26 @@ impl Kernel {
         if super::avx512() {
             return Kernel::Avx512;
         }
+        #[cfg(target_arch = "x86_64")]
+        if super::avx2() {
+            return Kernel::Avx2;
+        }
         Kernel::Portable
+    }
+
+    /// Every kernel this CPU runs (the tests compare them).
+    pub fn available() -> Vec<Kernel> {
+        let mut k = vec![Kernel::Portable];
+        #[cfg(target_arch = "x86_64")]
+        {
+            if super::avx512() {
+                k.push(Kernel::Avx512);
+            }
+            if super::avx2() {
+                k.push(Kernel::Avx2);
+            }
+        }
+        k
     }
 
     /// # Safety
@@ -423,6 +555,8 @@ impl Kernel {
                 Kernel::Portable => kernel_portable(kc, a, b, t),
                 #[cfg(target_arch = "x86_64")]
                 Kernel::Avx512 => avx512::kernel(kc, a, b, t),
+                #[cfg(target_arch = "x86_64")]
+                Kernel::Avx2 => avx2::kernel(kc, a, b, t),
             }
         }
     }
@@ -506,14 +640,10 @@ fn gemm_raw(kernel: Kernel, a: &[f32], lda: usize, m: usize, b: &PackedB, c: *mu
         }
         let rows = rows_per.min(m - r0);
         let p1 = (p0 + panels_per).min(panels);
-        let t0 = std::time::Instant::now();
         PACK_A.with(|buf| {
             let mut buf = buf.borrow_mut();
             block(kernel, a, lda, r0, rows, b, p0, p1, cp, ldc, e, &mut buf);
         });
-        if std::env::var("LM_TRACE").is_ok() {
-            eprintln!("task {t} on {:?}: rows {r0}+{rows} panels {p0}..{p1}: {:.2} ms", rayon::current_thread_index(), t0.elapsed().as_secs_f64() * 1e3);
-        }
     };
     let tasks = row_chunks * col_chunks;
     if tasks == 1 {
@@ -521,11 +651,6 @@ fn gemm_raw(kernel: Kernel, a: &[f32], lda: usize, m: usize, b: &PackedB, c: *mu
     } else {
         (0..tasks).into_par_iter().for_each(task);
     }
-}
-
-fn tune() -> (usize, usize, usize) {
-    let g = |n: &str, d: usize| std::env::var(n).ok().and_then(|v| v.parse().ok()).unwrap_or(d);
-    (g("LM_MC", MC), g("LM_KC", KC), g("LM_NC", 1 << 20))
 }
 
 /// How to cut the work into `row_chunks x col_chunks` tasks for the pool.
@@ -536,11 +661,6 @@ fn split(m: usize, n: usize, k: usize) -> (usize, usize) {
         return (1, 1);
     }
     let row_panels = m.div_ceil(MR);
-    if let Ok(v) = std::env::var("LM_SPLIT") {
-        let mut it = v.split(',').map(|x| x.parse::<usize>().unwrap());
-        let (rr, cc) = (it.next().unwrap(), it.next().unwrap());
-        return (m.div_ceil(rr).max(1), cc.min(n.div_ceil(NR)));
-    }
     if row_panels >= 2 * threads {
         // Row blocks of at most MC rows, a multiple of the thread count so they share out evenly.
         let blocks = m.div_ceil(threads * MC) * threads;
@@ -568,39 +688,34 @@ fn block(
 ) {
     let k = b.k;
     let n = b.n;
-    let (mc_max, kc_max, nc_max) = tune();
-    let nc_panels = (nc_max / NR).max(1);
-    for ic in (0..rows).step_by(mc_max) {
-        let mc = mc_max.min(rows - ic);
+    for ic in (0..rows).step_by(MC) {
+        let mc = MC.min(rows - ic);
         let mpanels = mc.div_ceil(MR);
-        // The C block (mc x nc) stays in L2 while the reduction runs over it; A is packed
-        // again for each column block (cheap next to the block's arithmetic).
-        for q0 in (p0..p1).step_by(nc_panels) {
-            let q1 = (q0 + nc_panels).min(p1);
-            for k0 in (0..k).step_by(kc_max) {
-                let kc = kc_max.min(k - k0);
-                buf.resize(mpanels * kc * MR);
-                let packed = buf.as_mut_slice();
-                pack_a(a, lda, r0 + ic, mc, k0, kc, packed);
-                let last = k0 + kc == k;
-                for p in q0..q1 {
-                    let col0 = p * NR;
-                    let bp = b.panel(p, k0);
-                    for ip in 0..mpanels {
-                        let row0 = r0 + ic + ip * MR;
-                        let t = TileOut {
-                            // SAFETY: (row0, col0) is inside C: row0 < m, col0 < n.
-                            c: unsafe { c.0.add(row0 * ldc + col0) },
-                            ldc,
-                            rows: MR.min(r0 + rows - row0),
-                            cols: NR.min(n - col0),
-                            accumulate: k0 > 0,
-                            epilogue: if last { Some((e, row0, col0)) } else { None },
-                        };
-                        // SAFETY: the panels hold kc rows from here; the tile is inside C and only
-                        // this task writes it; the kernel was chosen for this CPU.
-                        unsafe { kernel.run(kc, packed[ip * kc * MR..].as_ptr(), bp, &t) };
-                    }
+        // The reduction runs in KC slices over all of this task's column panels; the
+        // packed A block (MC x KC, 1 MiB) stays in L2 while the B panels stream past it.
+        for k0 in (0..k).step_by(KC) {
+            let kc = KC.min(k - k0);
+            buf.resize(mpanels * kc * MR);
+            let packed = buf.as_mut_slice();
+            pack_a(a, lda, r0 + ic, mc, k0, kc, packed);
+            let last = k0 + kc == k;
+            for p in p0..p1 {
+                let col0 = p * NR;
+                let bp = b.panel(p, k0);
+                for ip in 0..mpanels {
+                    let row0 = r0 + ic + ip * MR;
+                    let t = TileOut {
+                        // SAFETY: (row0, col0) is inside C: row0 < m, col0 < n.
+                        c: unsafe { c.0.add(row0 * ldc + col0) },
+                        ldc,
+                        rows: MR.min(r0 + rows - row0),
+                        cols: NR.min(n - col0),
+                        accumulate: k0 > 0,
+                        epilogue: if last { Some((e, row0, col0)) } else { None },
+                    };
+                    // SAFETY: the panels hold kc rows from here; the tile is inside C and only
+                    // this task writes it; the kernel was chosen for this CPU.
+                    unsafe { kernel.run(kc, packed[ip * kc * MR..].as_ptr(), bp, &t) };
                 }
             }
         }
@@ -660,17 +775,15 @@ mod tests {
     }
 
     fn kernels() -> Vec<Kernel> {
-        let mut v = vec![Kernel::Portable];
-        if Kernel::best() != Kernel::Portable {
-            v.push(Kernel::best());
-        }
-        v
+        let k = Kernel::available();
+        eprintln!("kernels on this CPU: {k:?}");
+        k
     }
 
     #[test]
     fn odd_shapes_match_a_reference() {
         for kernel in kernels() {
-            for &(m, k, n) in &[(1, 1, 1), (1, 7, 3), (13, 5, 31), (14, 256, 32), (15, 257, 33), (29, 300, 65), (100, 64, 100), (3, 513, 2)] {
+            for &(m, k, n) in &[(1, 1, 1), (1, 7, 3), (13, 5, 31), (14, 256, 32), (15, 257, 33), (29, 300, 65), (100, 64, 100), (3, 513, 2), (6, 9, 17), (11, 33, 24), (17, 2100, 45)] {
                 check(kernel, m, k, n, k, true);
                 check(kernel, m, k, n, k + 3, false);
             }

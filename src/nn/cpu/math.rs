@@ -1,6 +1,7 @@
 //! Element-wise math of the fused kernels: `exp`, `erf` and the activations, in
-//! AVX-512 (16 lanes) and in scalar form with the same formulas, so that the
-//! vector body and the tail of a row compute the same function.
+//! AVX-512 (16 lanes), AVX2 + FMA (8 lanes) and scalar form with the same
+//! formulas, so that the vector body and the tail of a row compute the same
+//! function.
 //!
 //! The formulas are ATen's vectorised CPU ones, so results sit as close to
 //! PyTorch as the operation order allows: GELU is `x/2 (1 + erf(x/sqrt 2))` with
@@ -99,6 +100,12 @@ pub fn act_slice(a: Act, xs: &mut [f32]) {
     if super::avx512() {
         // SAFETY: the CPU has AVX-512F (checked above).
         unsafe { avx512::act_slice(a, xs) };
+        return;
+    }
+    #[cfg(target_arch = "x86_64")]
+    if super::avx2() {
+        // SAFETY: the CPU has AVX2 and FMA (checked above).
+        unsafe { avx2::act_slice(a, xs) };
         return;
     }
     for x in xs {
@@ -234,6 +241,127 @@ pub mod avx512 {
     }
 }
 
+#[cfg(target_arch = "x86_64")]
+pub mod avx2 {
+    //! 8-lane versions for CPUs without AVX-512 (e.g. AMD Zen 2/3). Every
+    //! function needs AVX2 and FMA; they are inlined into kernels compiled with them.
+    use super::*;
+    use std::arch::x86_64::*;
+
+    /// `exp` on 8 lanes.
+    #[inline]
+    #[target_feature(enable = "avx2,fma")]
+    pub fn exp(x: __m256) -> __m256 {
+        let tiny = _mm256_cmp_ps::<_CMP_LT_OQ>(x, _mm256_set1_ps(EXP_LO));
+        let x = _mm256_min_ps(_mm256_max_ps(x, _mm256_set1_ps(EXP_LO)), _mm256_set1_ps(EXP_HI));
+        let n = _mm256_round_ps::<{ _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC }>(_mm256_mul_ps(x, _mm256_set1_ps(LOG2E)));
+        let r = _mm256_fnmadd_ps(n, _mm256_set1_ps(LN2_HI), x);
+        let r = _mm256_fnmadd_ps(n, _mm256_set1_ps(LN2_LO), r);
+        let mut p = _mm256_set1_ps(EXP_P[0]);
+        p = _mm256_fmadd_ps(p, r, _mm256_set1_ps(EXP_P[1]));
+        p = _mm256_fmadd_ps(p, r, _mm256_set1_ps(EXP_P[2]));
+        p = _mm256_fmadd_ps(p, r, _mm256_set1_ps(EXP_P[3]));
+        p = _mm256_fmadd_ps(p, r, _mm256_set1_ps(EXP_P[4]));
+        p = _mm256_fmadd_ps(p, r, _mm256_set1_ps(EXP_P[5]));
+        let y = _mm256_add_ps(_mm256_fmadd_ps(_mm256_mul_ps(p, r), r, r), _mm256_set1_ps(1.0));
+        // y * 2^n as y * 2^(n >> 1) * 2^(n - (n >> 1)), as the scalar form: n reaches 128,
+        // one step past the exponent field. Any split gives the same product here
+        // (n >= -126, so no intermediate is subnormal).
+        let ni = _mm256_cvtps_epi32(n);
+        let n1 = _mm256_srai_epi32::<1>(ni);
+        let n2 = _mm256_sub_epi32(ni, n1);
+        let bias = _mm256_set1_epi32(127);
+        let p1 = _mm256_castsi256_ps(_mm256_slli_epi32::<23>(_mm256_add_epi32(n1, bias)));
+        let p2 = _mm256_castsi256_ps(_mm256_slli_epi32::<23>(_mm256_add_epi32(n2, bias)));
+        // Lanes below EXP_LO are 0.
+        _mm256_andnot_ps(tiny, _mm256_mul_ps(_mm256_mul_ps(y, p1), p2))
+    }
+
+    /// `erf` on 8 lanes.
+    #[inline]
+    #[target_feature(enable = "avx2,fma")]
+    pub fn erf(x: __m256) -> __m256 {
+        let sign_bit = _mm256_set1_ps(-0.0);
+        let sign = _mm256_and_ps(x, sign_bit);
+        let ax = _mm256_andnot_ps(sign_bit, x);
+        let one = _mm256_set1_ps(1.0);
+        // An exact division, as the scalar form (Zen's vdivps issues every ~5 cycles: cheap enough).
+        let t = _mm256_div_ps(one, _mm256_fmadd_ps(_mm256_set1_ps(ERF_P), ax, one));
+        let mut r = _mm256_set1_ps(ERF_A[0]);
+        r = _mm256_fmadd_ps(r, t, _mm256_set1_ps(ERF_A[1]));
+        r = _mm256_fmadd_ps(r, t, _mm256_set1_ps(ERF_A[2]));
+        r = _mm256_fmadd_ps(r, t, _mm256_set1_ps(ERF_A[3]));
+        r = _mm256_fmadd_ps(r, t, _mm256_set1_ps(ERF_A[4]));
+        let e = exp(_mm256_sub_ps(_mm256_setzero_ps(), _mm256_mul_ps(x, x)));
+        let y = _mm256_fnmadd_ps(_mm256_mul_ps(e, t), r, one);
+        _mm256_or_ps(y, sign)
+    }
+
+    /// `1 / (1 + exp(-x))`.
+    #[inline]
+    #[target_feature(enable = "avx2,fma")]
+    fn sigmoid(x: __m256) -> __m256 {
+        let one = _mm256_set1_ps(1.0);
+        _mm256_div_ps(one, _mm256_add_ps(one, exp(_mm256_sub_ps(_mm256_setzero_ps(), x))))
+    }
+
+    /// The activation on 8 lanes.
+    #[inline]
+    #[target_feature(enable = "avx2,fma")]
+    pub fn act(a: Act, x: __m256) -> __m256 {
+        match a {
+            Act::None => x,
+            Act::Gelu => {
+                let e = erf(_mm256_mul_ps(x, _mm256_set1_ps(SQRT1_2)));
+                _mm256_mul_ps(_mm256_mul_ps(x, _mm256_set1_ps(0.5)), _mm256_add_ps(_mm256_set1_ps(1.0), e))
+            }
+            Act::GeluTanh => {
+                let mut v = [0.0f32; 8];
+                // SAFETY: v holds 8 floats.
+                unsafe { _mm256_storeu_ps(v.as_mut_ptr(), x) };
+                for e in &mut v {
+                    *e = super::act(Act::GeluTanh, *e);
+                }
+                // SAFETY: as above.
+                unsafe { _mm256_loadu_ps(v.as_ptr()) }
+            }
+            Act::QuickGelu => _mm256_mul_ps(x, sigmoid(_mm256_mul_ps(x, _mm256_set1_ps(1.702)))),
+            Act::Relu => _mm256_max_ps(x, _mm256_setzero_ps()),
+            Act::Silu => _mm256_mul_ps(x, sigmoid(x)),
+        }
+    }
+
+    /// A `maskload`/`maskstore` mask of the first `n` (<= 8) lanes.
+    #[inline]
+    #[target_feature(enable = "avx2")]
+    pub fn tail_mask(n: usize) -> __m256i {
+        _mm256_cmpgt_epi32(_mm256_set1_epi32(n as i32), _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7))
+    }
+
+    /// [`super::act_slice`] on 8 lanes at a time.
+    ///
+    /// # Safety
+    /// The CPU must have AVX2 and FMA.
+    #[target_feature(enable = "avx2,fma")]
+    pub unsafe fn act_slice(a: Act, xs: &mut [f32]) {
+        let n = xs.len();
+        let p = xs.as_mut_ptr();
+        let mut i = 0;
+        // SAFETY: every access is inside xs (full vectors below n, a masked one for the tail).
+        unsafe {
+            while i + 8 <= n {
+                _mm256_storeu_ps(p.add(i), act(a, _mm256_loadu_ps(p.add(i))));
+                i += 8;
+            }
+            if i < n {
+                let m = tail_mask(n - i);
+                let v = _mm256_maskload_ps(p.add(i), m);
+                _mm256_maskstore_ps(p.add(i), m, act(a, v));
+            }
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -319,11 +447,46 @@ mod tests {
         let xs = grid();
         for a in [Act::Gelu, Act::GeluTanh, Act::QuickGelu, Act::Relu, Act::Silu] {
             // Odd length: exercises the masked tail.
+            let check = |v: &[f32], which: &str| {
+                for (x, y) in xs.iter().zip(v) {
+                    let want = act(a, *x);
+                    assert!((want - y).abs() <= 2e-7 * want.abs().max(1.0), "{which} {a:?}({x}): vector {y}, scalar {want}");
+                }
+            };
             let mut v: Vec<f32> = xs.iter().copied().take(8003).collect();
             act_slice(a, &mut v);
-            for (x, y) in xs.iter().zip(&v) {
-                let want = act(a, *x);
-                assert!((want - y).abs() <= 2e-7 * want.abs().max(1.0), "{a:?}({x}): vector {y}, scalar {want}");
+            check(&v, "best");
+            #[cfg(target_arch = "x86_64")]
+            if crate::nn::cpu::avx2() {
+                let mut v: Vec<f32> = xs.iter().copied().take(8003).collect();
+                // SAFETY: the CPU has AVX2 and FMA.
+                unsafe { avx2::act_slice(a, &mut v) };
+                check(&v, "avx2");
+            }
+        }
+    }
+
+    /// The 8-lane `exp` and `erf` against the scalar twins (which the 2-ulp tests bound).
+    #[test]
+    #[cfg(target_arch = "x86_64")]
+    fn avx2_exp_and_erf_match_the_scalar_forms() {
+        use std::arch::x86_64::*;
+        if !crate::nn::cpu::avx2() {
+            eprintln!("skipped: this CPU has no AVX2 + FMA");
+            return;
+        }
+        let xs = grid();
+        for c in xs.chunks_exact(8) {
+            let (mut e, mut f) = ([0.0f32; 8], [0.0f32; 8]);
+            // SAFETY: the CPU has AVX2 and FMA; each array holds 8 floats.
+            unsafe {
+                let v = _mm256_loadu_ps(c.as_ptr());
+                _mm256_storeu_ps(e.as_mut_ptr(), avx2::exp(v));
+                _mm256_storeu_ps(f.as_mut_ptr(), avx2::erf(v));
+            }
+            for i in 0..8 {
+                assert_eq!(e[i].to_bits(), exp(c[i]).to_bits(), "exp({})", c[i]);
+                assert!((f[i] - erf(c[i])).abs() <= 1e-7, "erf({}): {} vs {}", c[i], f[i], erf(c[i]));
             }
         }
     }

@@ -33,12 +33,26 @@ pub fn avx512() -> bool {
     false
 }
 
+/// Whether this CPU runs the AVX2 + FMA kernels (checked once): x86-64 CPUs
+/// without AVX-512, such as AMD Zen 2/3 and Intel before Skylake-SP.
+#[cfg(target_arch = "x86_64")]
+pub fn avx2() -> bool {
+    static HAS: OnceLock<bool> = OnceLock::new();
+    *HAS.get_or_init(|| std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma"))
+}
+
+/// Whether this CPU runs the AVX2 kernels (never, off x86-64).
+#[cfg(not(target_arch = "x86_64"))]
+pub fn avx2() -> bool {
+    false
+}
+
 /// Whether the kernels are switched on for this process: where the CPU has
-/// AVX-512F (elsewhere burn's own kernels are faster than the portable
-/// micro-kernel), unless `LASTMETER_CPU_KERNELS=0` (to compare against burn).
+/// AVX-512F or AVX2 + FMA (elsewhere burn's own kernels are faster than the
+/// portable micro-kernel), unless `LASTMETER_CPU_KERNELS=0` (to compare against burn).
 pub fn enabled() -> bool {
     static ON: OnceLock<bool> = OnceLock::new();
-    *ON.get_or_init(|| avx512() && std::env::var("LASTMETER_CPU_KERNELS").map_or(true, |v| v != "0"))
+    *ON.get_or_init(|| (avx512() || avx2()) && std::env::var("LASTMETER_CPU_KERNELS").map_or(true, |v| v != "0"))
 }
 
 /// Whether the kernels serve tensors on `device`: the flex backend without

@@ -35,6 +35,28 @@ fn row(x: &[f32], w: &[f32], b: &[f32], eps: f32, out: &mut [MaybeUninit<f32>]) 
         unsafe { avx512::row(x, w, b, eps, out) };
         return;
     }
+    #[cfg(target_arch = "x86_64")]
+    if super::avx2() {
+        // SAFETY: the CPU has AVX2 and FMA.
+        unsafe { row_avx2(x, w, b, eps, out) };
+        return;
+    }
+    row_portable(x, w, b, eps, out)
+}
+
+/// [`row_portable`] compiled for AVX2 + FMA: the compiler vectorises it, and
+/// `mul_add` becomes one instruction instead of a call to libm's `fmaf`.
+///
+/// # Safety
+/// The CPU must have AVX2 and FMA.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn row_avx2(x: &[f32], w: &[f32], b: &[f32], eps: f32, out: &mut [MaybeUninit<f32>]) {
+    row_portable(x, w, b, eps, out)
+}
+
+#[inline(always)]
+fn row_portable(x: &[f32], w: &[f32], b: &[f32], eps: f32, out: &mut [MaybeUninit<f32>]) {
     let d = x.len() as f32;
     let mean = sum_lanes(x.iter().copied()) / d;
     let var = sum_lanes(x.iter().map(|&v| (v - mean) * (v - mean))) / d;
@@ -45,6 +67,7 @@ fn row(x: &[f32], w: &[f32], b: &[f32], eps: f32, out: &mut [MaybeUninit<f32>]) 
 }
 
 /// A sum in 16 interleaved partial sums, the order the vector version adds in.
+#[inline(always)]
 fn sum_lanes(it: impl Iterator<Item = f32>) -> f32 {
     let mut acc = [0.0f32; 16];
     for (i, v) in it.enumerate() {
