@@ -433,17 +433,7 @@ mod avx2 {
 mod tests {
     use super::*;
 
-    fn rand(n: usize, seed: u64) -> Vec<f32> {
-        let mut s = seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) | 1;
-        (0..n)
-            .map(|_| {
-                s ^= s << 13;
-                s ^= s >> 7;
-                s ^= s << 17;
-                ((s >> 40) as f32 / (1u64 << 24) as f32) * 2.0 - 1.0
-            })
-            .collect()
-    }
+    use super::super::gemm::tests::rand;
 
     /// f64 softmax attention on separate [B, H, N, hd] tensors.
     fn reference(s: Shape, q: &[f32], k: &[f32], v: &[f32], mask: Option<&dyn Fn(usize, usize, usize, usize) -> bool>, scale: f32) -> Vec<f32> {

@@ -723,10 +723,11 @@ fn block(
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
 
-    fn rand(n: usize, seed: u64) -> Vec<f32> {
+    /// Deterministic values in [-1, 1) (xorshift), shared by the kernels' tests.
+    pub(crate) fn rand(n: usize, seed: u64) -> Vec<f32> {
         let mut s = seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) | 1;
         (0..n)
             .map(|_| {
