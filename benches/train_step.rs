@@ -7,13 +7,19 @@
 //!   as the reference's step, to compare with `tools/bench_train.py` on the
 //!   same machine;
 //! - `from_tokens`: what `lastmeter train` runs per step (the embedding side is
-//!   computed once per dataset step, so a step starts from pooled tokens).
+//!   computed once per dataset step, so a step starts from pooled tokens);
+//! - `from_embeddings_burn`: `from_embeddings` with burn's ops and autodiff
+//!   (the path of every other device, and the CPU's before the hand-written
+//!   step of `src/train/cpu.rs`), for the speed-up in the same run.
+//!
+//! On flex the first two run the CPU fast path (`LASTMETER_CPU_KERNELS=0`
+//! switches it off, as for the models).
 
 use criterion::{Criterion, criterion_group, criterion_main};
 use lastmeter::checkpoint::{random_file, to_device, to_host};
 use lastmeter::models::decoder::DecoderConfig;
 use lastmeter::train::model::{self, Adam, Params};
-use lastmeter::train::trainer::train_step_on;
+use lastmeter::train::trainer::{train_step_burn, train_step_on};
 
 const B: usize = 32;
 
@@ -45,6 +51,13 @@ fn bench(c: &mut Criterion) {
         b.iter(|| {
             let scores = model::scores(tc.clone(), tg.clone());
             let out = train_step_on(&mut params, &mut adam, boxes.clone(), scores, &labels).unwrap();
+            (out, to_host(params.tensors[13].clone()).unwrap())
+        })
+    });
+    g.bench_function("released_b32_from_embeddings_burn", |b| {
+        b.iter(|| {
+            let scores = model::scores_burn(model::tokens_burn(cur.clone(), p), model::tokens_burn(goal.clone(), p));
+            let out = train_step_burn(&mut params, &mut adam, boxes.clone(), scores, &labels).unwrap();
             (out, to_host(params.tensors[13].clone()).unwrap())
         })
     });

@@ -6,9 +6,11 @@
 //! - [`extract`]: the dataset layout in, an embeddings directory out, through [`crate::pipeline::Policy`];
 //! - [`emb`]: embeddings directories (lastmeter's safetensors and the reference's `.pt` files, [`torch_pt`]), the sample list;
 //! - [`data`], [`model`], [`scheduler`], [`trainer`]: tokens and batches, the differentiable decoder, Adam, `ReduceLROnPlateau`, the loop;
+//! - [`cpu`]: the same training step hand-differentiated on host slices with lastmeter's GEMM (the flex device's fast path);
 //! - [`plot`]: the curves PNG; [`cli`]: the subcommands.
 
 pub mod cli;
+pub mod cpu;
 pub mod data;
 pub mod emb;
 pub mod exact;

@@ -169,6 +169,16 @@ impl Params {
 /// (x / max(‖x‖₂, 1e-12)) and adaptive average pooling to `pool x pool`, as
 /// `[N, pool², C]` tokens in row-major (y, x) order.
 pub fn tokens(embeddings: Tensor<4>, pool: usize) -> Tensor<3> {
+    let [n, c, h, w] = embeddings.dims();
+    if super::cpu::serves(&embeddings.device()) {
+        let x = crate::nn::cpu::View::of(embeddings);
+        return crate::nn::cpu::tensor(super::cpu::tokens(x.data(), n, c, h, w, pool), [n, pool * pool, c]);
+    }
+    tokens_burn(embeddings, pool)
+}
+
+/// [`tokens`] with burn's ops on any device (the reference of the CPU form).
+pub fn tokens_burn(embeddings: Tensor<4>, pool: usize) -> Tensor<3> {
     let [n, c, _, _] = embeddings.dims();
     let norm = (embeddings.clone() * embeddings.clone()).sum_dim(1).sqrt().clamp_min(1e-12);
     let x = adaptive_avg_pool2d(embeddings / norm, (pool, pool));
@@ -177,6 +187,16 @@ pub fn tokens(embeddings: Tensor<4>, pool: usize) -> Tensor<3> {
 
 /// Flattened score matrices `[B, T²]` of current and goal tokens `[B, T, C]`.
 pub fn scores(current: Tensor<3>, goal: Tensor<3>) -> Tensor<2> {
+    let [b, t, c] = current.dims();
+    if super::cpu::serves(&current.device()) && goal.dims() == [b, t, c] {
+        let (x, y) = (crate::nn::cpu::View::of(current), crate::nn::cpu::View::of(goal));
+        return crate::nn::cpu::tensor(super::cpu::scores(x.data(), y.data(), b, t, c), [b, t * t]);
+    }
+    scores_burn(current, goal)
+}
+
+/// [`scores`] with burn's ops on any device (the reference of the CPU form).
+pub fn scores_burn(current: Tensor<3>, goal: Tensor<3>) -> Tensor<2> {
     let [b, t, _] = current.dims();
     current.matmul(goal.swap_dims(1, 2)).reshape([b, t * t])
 }
@@ -278,11 +298,7 @@ impl Adam {
     pub fn update(&mut self, params: &mut Params, grads: Vec<Tensor<2>>) -> Result<()> {
         use rayon::prelude::*;
         self.step += 1;
-        let t = self.step as f64;
-        let bc1 = 1.0 - BETA1.powf(t);
-        let bc2_sqrt = (1.0 - BETA2.powf(t)).sqrt();
-        let neg_step_size = (-(self.lr / bc1)) as f32;
-        let (w1, b2, w2, bc2s, eps) = ((1.0 - BETA1) as f32, BETA2 as f32, (1.0 - BETA2) as f32, bc2_sqrt as f32, EPS as f32);
+        let consts = adam_consts(self.lr, self.step);
         for (k, g) in grads.into_iter().enumerate() {
             let shape = params.tensors[k].dims();
             let device = params.tensors[k].device();
@@ -295,17 +311,68 @@ impl Adam {
                 .zip(g.par_chunks(CHUNK))
                 .zip(self.m[k].par_chunks_mut(CHUNK))
                 .zip(self.v[k].par_chunks_mut(CHUNK))
-                .for_each(|(((p, g), m), v)| {
-                    for i in 0..p.len() {
-                        let gi = g[i];
-                        m[i] += w1 * (gi - m[i]);
-                        v[i] = v[i] * b2 + (w2 * gi) * gi;
-                        let denom = v[i].sqrt() / bc2s + eps;
-                        p[i] += (neg_step_size * m[i]) / denom;
-                    }
-                });
+                .for_each(|(((p, g), m), v)| adam_apply(p, g, m, v, consts));
             params.tensors[k] = to_device(p, shape, &device);
         }
         Ok(())
     }
+}
+
+/// The f32 constants of Adam's update number `step` (1-based) at `lr`:
+/// `[1 - beta1, beta2, 1 - beta2, sqrt(1 - beta2^t), eps, -lr / (1 - beta1^t)]`,
+/// computed in f64 (Python floats) as `torch.optim.Adam` does, then rounded.
+pub fn adam_consts(lr: f64, step: u64) -> [f32; 6] {
+    let t = step as f64;
+    let bc1 = 1.0 - BETA1.powf(t);
+    let bc2_sqrt = (1.0 - BETA2.powf(t)).sqrt();
+    let neg_step_size = (-(lr / bc1)) as f32;
+    [(1.0 - BETA1) as f32, BETA2 as f32, (1.0 - BETA2) as f32, bc2_sqrt as f32, EPS as f32, neg_step_size]
+}
+
+/// Adam's update of the elements `p` with gradient `g` and moments `m`, `v`
+/// (same lengths), element by element in the order of ATen's kernels (see
+/// [`Adam`]). The burn path and the CPU fast path ([`super::cpu`]) both run
+/// this; the AVX-512 form is the same IEEE operations (no fused multiply-add),
+/// so it gives the same bits as the scalar loop.
+pub fn adam_apply(p: &mut [f32], g: &[f32], m: &mut [f32], v: &mut [f32], consts: [f32; 6]) {
+    assert!(g.len() == p.len() && m.len() == p.len() && v.len() == p.len(), "adam_apply: lengths {} {} {} {}", p.len(), g.len(), m.len(), v.len());
+    #[cfg(target_arch = "x86_64")]
+    if crate::nn::cpu::avx512() {
+        // SAFETY: the CPU has AVX-512F (checked above).
+        unsafe { adam_avx512(p, g, m, v, consts) };
+        return;
+    }
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx2") {
+        // SAFETY: the CPU has AVX2 (checked above).
+        unsafe { adam_avx2(p, g, m, v, consts) };
+        return;
+    }
+    adam_scalar(p, g, m, v, consts);
+}
+
+#[inline(always)]
+fn adam_scalar(p: &mut [f32], g: &[f32], m: &mut [f32], v: &mut [f32], [w1, b2, w2, bc2s, eps, neg_step_size]: [f32; 6]) {
+    for i in 0..p.len() {
+        let gi = g[i];
+        m[i] += w1 * (gi - m[i]);
+        v[i] = v[i] * b2 + (w2 * gi) * gi;
+        let denom = v[i].sqrt() / bc2s + eps;
+        p[i] += (neg_step_size * m[i]) / denom;
+    }
+}
+
+/// [`adam_scalar`] compiled for AVX-512F (the compiler vectorises the loop; Rust never
+/// contracts `a * b + c` into a fused multiply-add, so the results are the scalar ones).
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+unsafe fn adam_avx512(p: &mut [f32], g: &[f32], m: &mut [f32], v: &mut [f32], consts: [f32; 6]) {
+    adam_scalar(p, g, m, v, consts)
+}
+
+/// [`adam_scalar`] compiled for AVX2 (8 lanes; the same results, as above).
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn adam_avx2(p: &mut [f32], g: &[f32], m: &mut [f32], v: &mut [f32], consts: [f32; 6]) {
+    adam_scalar(p, g, m, v, consts)
 }

@@ -298,13 +298,33 @@ fn host2(t: Tensor<2>) -> Result<Vec<f32>> {
 
 /// One training step on `batch`: forward with autodiff, loss, backward, Adam.
 /// Returns the loss and the predictions of the forward (before the update).
+///
+/// On the flex device with lastmeter's CPU kernels ([`super::cpu::serves`]) the
+/// step is [`super::cpu::train_step`] on the host data; elsewhere burn's autodiff.
 pub fn train_step(params: &mut Params, adam: &mut Adam, batch: &Batch, t: usize, c: usize, device: &Device) -> Result<(f32, Vec<[u8; 3]>)> {
+    if super::cpu::serves(device) {
+        if batch.current.len() != batch.n * t * c || batch.goal.len() != batch.n * t * c {
+            return Err(Error::Input(format!("training step: tokens of {} values for {} samples of [{t}, {c}]", batch.current.len(), batch.n)));
+        }
+        let scores = super::cpu::scores(&batch.current, &batch.goal, batch.n, t, c);
+        return super::cpu::train_step(params, adam, &batch.boxes, &scores, &batch.labels);
+    }
     let (boxes, scores) = batch.inputs(t, c, device);
-    train_step_on(params, adam, boxes, scores, &batch.labels)
+    train_step_burn(params, adam, boxes, scores, &batch.labels)
 }
 
-/// [`train_step`] on device inputs: boxes `[B, 8]`, flattened score matrices `[B, T²]`, labels.
+/// [`train_step`] on device inputs: boxes `[B, 8]`, flattened score matrices `[B, T²]`, labels
+/// (the CPU fast path on flex, as [`train_step`], else burn's autodiff).
 pub fn train_step_on(params: &mut Params, adam: &mut Adam, boxes: Tensor<2>, scores: Tensor<2>, labels: &[[u8; 3]]) -> Result<(f32, Vec<[u8; 3]>)> {
+    if super::cpu::serves(&boxes.device()) {
+        let (b, s) = (crate::nn::cpu::View::of(boxes), crate::nn::cpu::View::of(scores));
+        return super::cpu::train_step(params, adam, b.data(), s.data(), labels);
+    }
+    train_step_burn(params, adam, boxes, scores, labels)
+}
+
+/// The training step with burn's autodiff, on any device (the reference of [`super::cpu::train_step`]).
+pub fn train_step_burn(params: &mut Params, adam: &mut Adam, boxes: Tensor<2>, scores: Tensor<2>, labels: &[[u8; 3]]) -> Result<(f32, Vec<[u8; 3]>)> {
     let leaves = params.leaves();
     let logits = model::logits(&leaves, boxes.autodiff(), scores.autodiff());
     let loss = model::cross_entropy(logits.clone(), labels);

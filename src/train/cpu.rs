@@ -1,0 +1,703 @@
+//! The training step on the flex device, on host f32 slices: the decoder's
+//! forward, the cross-entropy, a hand-written backward and Adam, with the
+//! `gemm` crate (the one under burn-flex's matmul; AVX2+FMA or AVX-512 picked
+//! at run time) for every product, its operands given by strides so that no
+//! transpose is ever copied.
+//!
+//! burn's autodiff (the path every other device takes, [`super::trainer::train_step_burn`])
+//! is the reference this is tested against (`tests` below, odd sizes). What
+//! makes it faster than the autodiff graph:
+//! - no transposed copies: `dX = dY Wᵀ` and `dW = Xᵀ dY` read `W` and `X`
+//!   through swapped strides;
+//! - `dW = Xᵀ dY` is computed block of rows by block of rows, each block fed
+//!   straight to Adam while it is in cache: the gradient of a weight never
+//!   goes to memory, and Adam's moments and the parameter are read and written
+//!   once per step, in place (the parameter tensors are uniquely owned flex
+//!   tensors, mutated without a copy);
+//! - a layer's weight is updated as soon as its `dX` has been computed (it is
+//!   not needed afterwards), which is the same arithmetic as computing every
+//!   gradient first: no gradient depends on an updated weight;
+//! - only the box-feature half of `dH₀` is computed: the other half is the
+//!   gradient of the score matrix, which depends on no weight;
+//! - SiLU's derivative `σ(z) (1 + z (1 - σ(z)))` (ATen's `silu_backward`) from
+//!   the stored pre-activations, 16 lanes at a time.
+//!
+//! Adam's per-element arithmetic is [`super::model::adam_apply`], shared with
+//! the burn path, so both compute the same update from the same gradient.
+
+use burn::backend::Flex;
+use burn::backend::flex::FlexTensor;
+use burn::tensor::{DType, Tensor};
+use rayon::prelude::*;
+
+use super::model::{Adam, Params, adam_apply, adam_consts};
+use crate::error::{Error, Result};
+use crate::nn::cpu::math;
+
+/// Whether the fast path serves tensors on `device`: the flex device (without
+/// autodiff), unless `LASTMETER_CPU_KERNELS=0` (to compare against burn, as
+/// for the models' kernels). Unlike those kernels it runs on any x86-64 (and
+/// elsewhere): the GEMM picks its own instruction set.
+pub fn serves(device: &burn::tensor::Device) -> bool {
+    static ON: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
+    let on = *ON.get_or_init(|| std::env::var("LASTMETER_CPU_KERNELS").map_or(true, |v| v != "0"));
+    on && matches!(device.as_dispatch(), burn::backend::DispatchDevice::Flex(_))
+}
+
+/// A matrix operand: its elements and the strides of its rows and columns.
+#[derive(Clone, Copy)]
+struct Mat<'a> {
+    data: &'a [f32],
+    rs: usize,
+    cs: usize,
+}
+
+impl<'a> Mat<'a> {
+    /// Row-major with `cols` columns.
+    fn rows(data: &'a [f32], cols: usize) -> Self {
+        Mat { data, rs: cols, cs: 1 }
+    }
+
+    /// The transpose of a row-major matrix with `cols` columns.
+    fn t(data: &'a [f32], cols: usize) -> Self {
+        Mat { data, rs: 1, cs: cols }
+    }
+
+    fn check(&self, r: usize, c: usize, what: &str) {
+        assert!(r == 0 || c == 0 || (r - 1) * self.rs + (c - 1) * self.cs < self.data.len(), "{what}: [{r}, {c}] outside {} values", self.data.len());
+    }
+}
+
+/// `c[m, n] (row-major, row stride ldc) = a[m, k] · b[k, n]`, plus `c`'s
+/// previous contents when `accumulate`; on the rayon pool when `parallel`.
+#[allow(clippy::too_many_arguments)]
+fn matmul(m: usize, n: usize, k: usize, a: Mat, b: Mat, c: &mut [f32], ldc: usize, accumulate: bool, parallel: bool) {
+    if m == 0 || n == 0 {
+        return;
+    }
+    a.check(m, k, "matmul lhs");
+    b.check(k, n, "matmul rhs");
+    assert!((m - 1) * ldc + n <= c.len(), "matmul: C [{m}, {n}] with stride {ldc} outside {} values", c.len());
+    if k == 0 {
+        if !accumulate {
+            (0..m).for_each(|i| c[i * ldc..i * ldc + n].fill(0.0));
+        }
+        return;
+    }
+    let par = if parallel && m * n * k >= 1 << 18 { gemm::Parallelism::Rayon(rayon::current_num_threads()) } else { gemm::Parallelism::None };
+    // SAFETY: every element the strides reach is inside its slice (checked above); C is
+    // written through the unique borrow; the operands do not alias C.
+    unsafe {
+        gemm::gemm(
+            m,
+            n,
+            k,
+            c.as_mut_ptr(),
+            1,
+            ldc as isize,
+            accumulate,
+            a.data.as_ptr(),
+            a.cs as isize,
+            a.rs as isize,
+            b.data.as_ptr(),
+            b.cs as isize,
+            b.rs as isize,
+            1.0,
+            1.0,
+            false,
+            false,
+            false,
+            par,
+        )
+    }
+}
+
+/// `c[m, n] = a[m, k] · b[k, n] + bias`, all row-major.
+fn linear(a: &[f32], m: usize, b: &[f32], k: usize, n: usize, bias: &[f32], c: &mut [f32]) {
+    for r in 0..m {
+        c[r * n..(r + 1) * n].copy_from_slice(&bias[..n]);
+    }
+    matmul(m, n, k, Mat::rows(a, k), Mat::rows(b, n), c, n, true, true);
+}
+
+/// SiLU of `z` into `a`: `z σ(z)`, `σ(z) = 1 / (1 + exp(-z))`.
+fn silu(z: &[f32], a: &mut [f32]) {
+    map2(z, a, false)
+}
+
+/// `g[i] *= silu'(z[i])` with `silu'(z) = σ(z) (1 + z (1 - σ(z)))` (ATen's `silu_backward`).
+fn silu_backward(z: &[f32], g: &mut [f32]) {
+    map2(z, g, true)
+}
+
+/// `out = silu(z)`, or `out *= silu'(z)` when `backward`.
+fn map2(z: &[f32], out: &mut [f32], backward: bool) {
+    assert_eq!(z.len(), out.len());
+    #[cfg(target_arch = "x86_64")]
+    if crate::nn::cpu::avx512() {
+        // SAFETY: the CPU has AVX-512F (checked above).
+        unsafe { avx512::map2(z, out, backward) };
+        return;
+    }
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
+        // SAFETY: the CPU has AVX2 and FMA (checked above).
+        unsafe { map2_avx2(z, out, backward) };
+        return;
+    }
+    map2_scalar(z, out, backward)
+}
+
+#[inline(always)]
+fn map2_scalar(z: &[f32], out: &mut [f32], backward: bool) {
+    for (x, o) in z.iter().zip(out.iter_mut()) {
+        let s = 1.0 / (1.0 + math::exp(-x));
+        *o = if backward { *o * (s * (1.0 + x * (1.0 - s))) } else { x * s };
+    }
+}
+
+/// [`map2_scalar`] compiled for AVX2 + FMA, for the compiler to vectorise
+/// (`math::exp`'s `mul_add`s are fused either way: the same results).
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn map2_avx2(z: &[f32], out: &mut [f32], backward: bool) {
+    map2_scalar(z, out, backward)
+}
+
+#[cfg(target_arch = "x86_64")]
+mod avx512 {
+    use super::math;
+    use std::arch::x86_64::*;
+
+    /// 16 lanes of [`super::map2`]'s scalar loop (the same formulas; `exp` is the vector twin of `math::exp`).
+    #[inline]
+    #[target_feature(enable = "avx512f")]
+    fn lanes(zv: __m512, o: __m512, backward: bool) -> __m512 {
+        let one = _mm512_set1_ps(1.0);
+        let s = _mm512_div_ps(one, _mm512_add_ps(one, math::avx512::exp(_mm512_sub_ps(_mm512_setzero_ps(), zv))));
+        if backward {
+            _mm512_mul_ps(o, _mm512_mul_ps(s, _mm512_add_ps(one, _mm512_mul_ps(zv, _mm512_sub_ps(one, s)))))
+        } else {
+            _mm512_mul_ps(zv, s)
+        }
+    }
+
+    /// # Safety
+    /// The CPU must have AVX-512F; `z` and `out` have the same length.
+    #[target_feature(enable = "avx512f")]
+    pub unsafe fn map2(z: &[f32], out: &mut [f32], backward: bool) {
+        let n = z.len().min(out.len());
+        let (zp, op) = (z.as_ptr(), out.as_mut_ptr());
+        let mut i = 0;
+        // SAFETY: every access is inside z and out (full vectors below n, a masked one for the tail).
+        unsafe {
+            while i + 16 <= n {
+                let r = lanes(_mm512_loadu_ps(zp.add(i)), _mm512_loadu_ps(op.add(i)), backward);
+                _mm512_storeu_ps(op.add(i), r);
+                i += 16;
+            }
+            if i < n {
+                let m = math::avx512::tail_mask(n - i);
+                let r = lanes(_mm512_maskz_loadu_ps(m, zp.add(i)), _mm512_maskz_loadu_ps(m, op.add(i)), backward);
+                _mm512_mask_storeu_ps(op.add(i), m, r);
+            }
+        }
+    }
+}
+
+/// What happens to a layer's gradient once it is computed.
+enum Sink<'a> {
+    /// Adam's update of the parameter in place (moments `m`, `v` of the same layout).
+    Adam { consts: [f32; 6] },
+    /// Collected (tests): one vector per parameter tensor.
+    Collect(&'a mut Vec<Vec<f32>>),
+}
+
+/// Rows of `dW` computed (and updated) per task: about 64 K floats (256 KiB:
+/// the block is still in L2 when Adam reads it).
+fn block_rows(d_out: usize) -> usize {
+    (BLOCK / d_out.max(1)).max(1)
+}
+
+/// Target floats of a `dW` block.
+const BLOCK: usize = 1 << 16;
+
+thread_local! {
+    static SCRATCH: std::cell::Cell<Vec<f32>> = const { std::cell::Cell::new(Vec::new()) };
+}
+
+/// The gradient of one linear layer's weight `dW = Xᵀ dY` (`X` `[b, d_in]`,
+/// `dY` `[b, d_out]`) and bias `Σ_b dY`, handed to `sink` block of rows by block.
+#[allow(clippy::too_many_arguments)]
+fn weight_grad(
+    x: &[f32],
+    dy: &[f32],
+    b: usize,
+    d_in: usize,
+    d_out: usize,
+    w: &mut [f32],
+    bias: &mut [f32],
+    state: Option<(&mut [f32], &mut [f32], &mut [f32], &mut [f32])>,
+    sink: &mut Sink,
+) {
+    let mut db = vec![0.0f32; d_out];
+    for r in 0..b {
+        for (acc, v) in db.iter_mut().zip(&dy[r * d_out..(r + 1) * d_out]) {
+            *acc += v;
+        }
+    }
+    // Rows r0.. of Xᵀ: element (i, r) = x[r * d_in + r0 + i].
+    let xt = |r0: usize| Mat { data: &x[r0..], rs: 1, cs: d_in };
+    let dy = Mat::rows(dy, d_out);
+    match sink {
+        Sink::Adam { consts } => {
+            let (wm, wv, bm, bv) = state.expect("Adam moments");
+            let consts = *consts;
+            let rows = block_rows(d_out);
+            let blk = rows * d_out;
+            w.par_chunks_mut(blk).zip(wm.par_chunks_mut(blk)).zip(wv.par_chunks_mut(blk)).enumerate().for_each(|(i, ((w, m), v))| {
+                let n = w.len() / d_out;
+                // Taken out of the thread-local (not borrowed), so a nested use cannot conflict.
+                let mut g = SCRATCH.take();
+                g.resize(w.len(), 0.0);
+                matmul(n, d_out, b, xt(i * rows), dy, &mut g, d_out, false, false);
+                adam_apply(w, &g, m, v, consts);
+                SCRATCH.set(g);
+            });
+            adam_apply(bias, &db, bm, bv, consts);
+        }
+        Sink::Collect(out) => {
+            let mut g = vec![0.0f32; d_in * d_out];
+            matmul(d_in, d_out, b, xt(0), dy, &mut g, d_out, false, true);
+            out.push(g);
+            out.push(db);
+        }
+    }
+}
+
+/// The parameters as mutable f32 slices: the flex tensors taken out of `params`
+/// (uniquely owned ones are mutated in place, shared ones copied first), put
+/// back by [`put_back`].
+fn take_params(params: &mut Params) -> Result<Vec<FlexTensor>> {
+    let tensors = std::mem::take(&mut params.tensors);
+    let mut out = Vec::with_capacity(tensors.len());
+    for t in tensors {
+        let t = match t.try_into_primitive::<Flex>() {
+            Ok(t) => t,
+            Err(_) => return Err(Error::Backend("cpu training step: a parameter is not on the flex device".into())),
+        };
+        let t = if t.dtype() != DType::F32 {
+            Tensor::<2>::from_primitive::<Flex>(t).cast(DType::F32).try_into_primitive::<Flex>().map_err(|_| Error::Backend("flex".into()))?
+        } else {
+            t
+        };
+        let t = match t.layout().contiguous_offsets() {
+            Some((0, _)) => t,
+            _ => t.to_contiguous(),
+        };
+        out.push(t);
+    }
+    Ok(out)
+}
+
+fn put_back(params: &mut Params, tensors: Vec<FlexTensor>) {
+    params.tensors = tensors.into_iter().map(Tensor::<2>::from_primitive::<Flex>).collect();
+}
+
+fn slice_mut(t: &mut FlexTensor) -> &mut [f32] {
+    let n = t.layout().num_elements();
+    &mut t.storage_mut::<f32>()[..n]
+}
+
+/// Checks the inputs of a step against the architecture.
+fn check(params: &Params, boxes: &[f32], scores: &[f32], labels: &[[u8; 3]]) -> Result<usize> {
+    let b = labels.len();
+    let t2 = params.config.box_features();
+    if b == 0 {
+        return Err(Error::Input("training step: empty batch".into()));
+    }
+    if boxes.len() != b * 8 || scores.len() != b * t2 {
+        return Err(Error::Input(format!(
+            "training step: {b} labels, {} box values (expected {}), {} score values (expected {})",
+            boxes.len(),
+            b * 8,
+            scores.len(),
+            b * t2
+        )));
+    }
+    if let Some(l) = labels.iter().find(|l| l.iter().any(|&c| c > 2)) {
+        return Err(Error::Input(format!("training step: label {l:?} outside {{0, 1, 2}}")));
+    }
+    Ok(b)
+}
+
+/// The layer shapes `(d_in, d_out)`: box MLP, trunk, fused heads.
+fn dims(params: &Params) -> [(usize, usize); 7] {
+    let c = &params.config;
+    let (t2, h, bh) = (c.box_features(), c.hidden, c.box_hidden);
+    [(8, bh), (bh, t2), (2 * t2, h), (h, h), (h, h), (h, h), (h, 9)]
+}
+
+/// The forward, the loss and the backward of one batch; the gradients go to `sink`.
+/// Returns the loss and the `[b, 9]` logits.
+fn step_inner(w: &mut [&mut [f32]], boxes: &[f32], scores: &[f32], labels: &[[u8; 3]], d: [(usize, usize); 7], mut adam: Option<&mut Adam>, sink: &mut Sink) -> (f32, Vec<f32>) {
+    let b = labels.len();
+    let t2 = d[1].1;
+    // Forward. xs[k] is the input of layer k, zs[k] its pre-activation output (k < 6).
+    let mut xs: Vec<Vec<f32>> = Vec::with_capacity(7);
+    let mut zs: Vec<Vec<f32>> = Vec::with_capacity(6);
+    xs.push(boxes.to_vec());
+    for k in 0..7 {
+        let (din, dout) = d[k];
+        let mut z = vec![0.0f32; b * dout];
+        linear(&xs[k], b, &w[2 * k][..], din, dout, &w[2 * k + 1][..], &mut z);
+        if k == 6 {
+            zs.push(z);
+            break;
+        }
+        let next = if k == 1 {
+            // h₀ = [silu(box features) | scores]
+            let mut h = vec![0.0f32; b * 2 * t2];
+            for r in 0..b {
+                let row = &mut h[r * 2 * t2..(r + 1) * 2 * t2];
+                silu(&z[r * t2..(r + 1) * t2], &mut row[..t2]);
+                row[t2..].copy_from_slice(&scores[r * t2..(r + 1) * t2]);
+            }
+            h
+        } else {
+            let mut a = vec![0.0f32; z.len()];
+            silu(&z, &mut a);
+            a
+        };
+        zs.push(z);
+        xs.push(next);
+    }
+    let logits = zs.pop().expect("logits");
+    // Cross-entropy over the b x 3 (sample, head) pairs and its gradient.
+    let n = (b * 3) as f32;
+    let mut loss = 0.0f32;
+    let mut g = vec![0.0f32; b * 9];
+    for (i, l) in labels.iter().enumerate() {
+        for h in 0..3 {
+            let x = &logits[i * 9 + h * 3..i * 9 + h * 3 + 3];
+            let m = x[0].max(x[1]).max(x[2]);
+            let e = [(x[0] - m).exp(), (x[1] - m).exp(), (x[2] - m).exp()];
+            let s = e[0] + e[1] + e[2];
+            let c = l[h] as usize;
+            loss += (x[c] - m) - s.ln();
+            for j in 0..3 {
+                g[i * 9 + h * 3 + j] = (e[j] / s - if j == c { 1.0 } else { 0.0 }) / n;
+            }
+        }
+    }
+    let loss = -loss / n;
+    // Backward, last layer first; a layer's weight is updated once its dX is computed.
+    let mut collected = Vec::new();
+    for k in (0..7).rev() {
+        let (din, dout) = d[k];
+        let g_prev = if k > 0 {
+            // dX = dY Wᵀ (for layer 2 only the box-feature columns of h₀: the first t2 rows of W).
+            let cols = if k == 2 { t2 } else { din };
+            let mut dx = vec![0.0f32; b * cols];
+            matmul(b, cols, dout, Mat::rows(&g, dout), Mat::t(&w[2 * k][..cols * dout], dout), &mut dx, cols, false, true);
+            silu_backward(&zs[k - 1], &mut dx);
+            Some(dx)
+        } else {
+            None
+        };
+        let (wk, rest) = w.split_at_mut(2 * k + 1);
+        let wk = &mut wk[2 * k];
+        let bk = &mut rest[0];
+        let state = adam.as_deref_mut().map(|a| {
+            let (m0, m1) = a.m.split_at_mut(2 * k + 1);
+            let (v0, v1) = a.v.split_at_mut(2 * k + 1);
+            (&mut m0[2 * k][..], &mut v0[2 * k][..], &mut m1[0][..], &mut v1[0][..])
+        });
+        if matches!(sink, Sink::Adam { .. }) {
+            weight_grad(&xs[k], &g, b, din, dout, wk, bk, state, sink);
+        } else {
+            weight_grad(&xs[k], &g, b, din, dout, wk, bk, None, &mut Sink::Collect(&mut collected));
+        }
+        if let Some(gp) = g_prev {
+            g = gp;
+        }
+    }
+    if let Sink::Collect(out) = sink {
+        // Collected last layer first, two at a time: back to parameter order.
+        let pairs: Vec<_> = collected.chunks_exact(2).map(|c| c.to_vec()).collect();
+        for p in pairs.into_iter().rev() {
+            out.extend(p);
+        }
+    }
+    (loss, logits)
+}
+
+/// One training step (forward, cross-entropy, backward, Adam) on host inputs:
+/// boxes `[b, 8]`, flattened score matrices `[b, T²]`, labels. Returns the loss
+/// and the predictions of the forward (before the update).
+pub fn train_step(params: &mut Params, adam: &mut Adam, boxes: &[f32], scores: &[f32], labels: &[[u8; 3]]) -> Result<(f32, Vec<[u8; 3]>)> {
+    check(params, boxes, scores, labels)?;
+    let d = dims(params);
+    if adam.m.len() != params.tensors.len() || adam.v.len() != params.tensors.len() {
+        return Err(Error::Backend(format!("Adam: {} moment tensors for {} parameters", adam.m.len(), params.tensors.len())));
+    }
+    for (k, t) in params.tensors.iter().enumerate() {
+        let n: usize = t.dims().iter().product();
+        if adam.m[k].len() != n || adam.v[k].len() != n {
+            return Err(Error::Backend(format!("Adam: parameter {k} has {n} elements, its moments {} and {}", adam.m[k].len(), adam.v[k].len())));
+        }
+    }
+    let mut tensors = take_params(params)?;
+    adam.step += 1;
+    let mut sink = Sink::Adam { consts: adam_consts(adam.lr, adam.step) };
+    let (loss, logits) = {
+        let mut w: Vec<&mut [f32]> = tensors.iter_mut().map(slice_mut).collect();
+        step_inner(&mut w, boxes, scores, labels, d, Some(adam), &mut sink)
+    };
+    put_back(params, tensors);
+    Ok((loss, super::model::predictions(&logits)))
+}
+
+/// The loss, `[b, 9]` logits and the gradients (one per parameter tensor, in
+/// [`Params::tensors`] order) of one batch, without an update (tests).
+pub fn gradients(params: &mut Params, boxes: &[f32], scores: &[f32], labels: &[[u8; 3]]) -> Result<(f32, Vec<f32>, Vec<Vec<f32>>)> {
+    check(params, boxes, scores, labels)?;
+    let d = dims(params);
+    let mut tensors = take_params(params)?;
+    let mut grads = Vec::new();
+    let (loss, logits) = {
+        let mut w: Vec<&mut [f32]> = tensors.iter_mut().map(slice_mut).collect();
+        step_inner(&mut w, boxes, scores, labels, d, None, &mut Sink::Collect(&mut grads))
+    };
+    put_back(params, tensors);
+    Ok((loss, logits, grads))
+}
+
+/// Flattened score matrices `[b, T²]` of current and goal tokens `[b, T, C]`:
+/// `S = cur · goalᵀ` per sample.
+pub fn scores(current: &[f32], goal: &[f32], b: usize, t: usize, c: usize) -> Vec<f32> {
+    assert!(current.len() == b * t * c && goal.len() == b * t * c, "scores: {} and {} values for [{b}, {t}, {c}]", current.len(), goal.len());
+    let mut out = vec![0.0f32; b * t * t];
+    out.par_chunks_mut(t * t).enumerate().for_each(|(i, s)| {
+        let (x, y) = (&current[i * t * c..(i + 1) * t * c], &goal[i * t * c..(i + 1) * t * c]);
+        matmul(t, t, c, Mat::rows(x, c), Mat::t(y, c), s, t, false, false);
+    });
+    out
+}
+
+/// The embedding side of the decoder on host embeddings `[n, C, H, W]`:
+/// `F.normalize(dim=1)` (x / max(‖x‖₂, 1e-12)) and adaptive average pooling to
+/// `pool x pool` (PyTorch's windows, [`crate::models::decoder::adaptive_pool_matrix`]),
+/// as `[n, pool², C]` tokens in row-major (y, x) order.
+pub fn tokens(x: &[f32], n: usize, c: usize, h: usize, w: usize, pool: usize) -> Vec<f32> {
+    assert_eq!(x.len(), n * c * h * w, "tokens: {} values for [{n}, {c}, {h}, {w}]", x.len());
+    let t = pool * pool;
+    // PyTorch's windows [floor(i L / p), ceil((i + 1) L / p)) and their weights, once.
+    let windows = |len: usize| -> Vec<(usize, usize, f32)> {
+        (0..pool)
+            .map(|i| {
+                let (a, b) = (i * len / pool, ((i + 1) * len).div_ceil(pool));
+                (a, b, 1.0 / (b - a) as f32)
+            })
+            .collect()
+    };
+    let (wy, wx) = (windows(h), windows(w));
+    let hw = h * w;
+    let mut out = vec![0.0f32; n * t * c];
+    out.par_chunks_mut(t * c).enumerate().for_each(|(s, o)| {
+        let e = &x[s * c * hw..(s + 1) * c * hw];
+        let mut sq = vec![0.0f32; hw];
+        for ch in 0..c {
+            for (a, v) in sq.iter_mut().zip(&e[ch * hw..(ch + 1) * hw]) {
+                *a += v * v;
+            }
+        }
+        let norm: Vec<f32> = sq.iter().map(|s| s.sqrt().max(1e-12)).collect();
+        let mut xn = vec![0.0f32; hw];
+        let mut rows = vec![0.0f32; h * pool];
+        for ch in 0..c {
+            for ((d, v), nv) in xn.iter_mut().zip(&e[ch * hw..(ch + 1) * hw]).zip(&norm) {
+                *d = v / nv;
+            }
+            // Width first, then height (the order of `adaptive_avg_pool2d`'s two matmuls).
+            for y in 0..h {
+                let row = &xn[y * w..(y + 1) * w];
+                for (ox, &(x0, x1, f)) in wx.iter().enumerate() {
+                    let mut r = 0.0f32;
+                    for v in &row[x0..x1] {
+                        r += v * f;
+                    }
+                    rows[y * pool + ox] = r;
+                }
+            }
+            for (oy, &(y0, y1, f)) in wy.iter().enumerate() {
+                for ox in 0..pool {
+                    let mut acc = 0.0f32;
+                    for y in y0..y1 {
+                        acc += rows[y * pool + ox] * f;
+                    }
+                    o[(oy * pool + ox) * c + ch] = acc;
+                }
+            }
+        }
+    });
+    out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::checkpoint::{random_file, to_device, to_host};
+    use crate::models::decoder::DecoderConfig;
+    use crate::train::model;
+    use crate::train::trainer::train_step_burn;
+
+    fn device() -> burn::tensor::Device {
+        crate::device::parse("cpu").unwrap()
+    }
+
+    fn host<const D: usize>(t: Tensor<D>) -> Vec<f32> {
+        to_host(t).unwrap().to_f32().unwrap()
+    }
+
+    /// Worst |a - b| relative to max |b|.
+    fn rel(a: &[f32], b: &[f32]) -> f32 {
+        assert_eq!(a.len(), b.len());
+        let scale = b.iter().fold(0.0f32, |m, x| m.max(x.abs())).max(f32::MIN_POSITIVE);
+        a.iter().zip(b).fold(0.0f32, |m, (x, y)| m.max((x - y).abs())) / scale
+    }
+
+    struct Case {
+        config: DecoderConfig,
+        b: usize,
+        boxes: Vec<f32>,
+        cur: Vec<f32>,
+        goal: Vec<f32>,
+        labels: Vec<[u8; 3]>,
+    }
+
+    /// A batch of `b` samples with 16x16 embeddings of `config.embed_dim` channels
+    /// (one all-zero, as a step where nothing was detected), boxes in panorama pixels.
+    fn case(config: DecoderConfig, b: usize, seed: u64) -> Case {
+        let shape = vec![b, config.embed_dim, 16, 16];
+        let mut f = random_file(&[("c".into(), shape.clone()), ("g".into(), shape.clone())], seed, 1.0);
+        let mut cur = f.take_f32("c", &shape).unwrap();
+        let goal = f.take_f32("g", &shape).unwrap();
+        let per = config.embed_dim * 256;
+        cur[per..2 * per].iter_mut().for_each(|x| *x = 0.0);
+        let boxes = (0..b * 8).map(|i| ((i * 37 + seed as usize * 11) % 1900) as f32).collect();
+        let labels = (0..b).map(|i| [(i % 3) as u8, ((i / 3 + seed as usize) % 3) as u8, ((i / 2) % 3) as u8]).collect();
+        Case { config, b, boxes, cur, goal, labels }
+    }
+
+    fn configs() -> Vec<(DecoderConfig, usize)> {
+        vec![
+            // Odd sizes everywhere: tails of every GEMM tile and vector.
+            (DecoderConfig { embed_dim: 13, pool_size: 3, box_hidden: 7, hidden: 37 }, 5),
+            // Large enough for the GEMMs to split across threads and for several dW blocks per layer.
+            (DecoderConfig { embed_dim: 40, pool_size: 4, box_hidden: 45, hidden: 301 }, 33),
+        ]
+    }
+
+    /// Tokens and score matrices vs burn's ops.
+    fn inputs(c: &Case) -> (Vec<f32>, Vec<f32>) {
+        let d = device();
+        let (e, p) = (c.config.embed_dim, c.config.pool_size);
+        let t = p * p;
+        let shape = [c.b, e, 16, 16];
+        let tc = tokens(&c.cur, c.b, e, 16, 16, p);
+        let tg = tokens(&c.goal, c.b, e, 16, 16, p);
+        let want_c = host(model::tokens_burn(to_device(c.cur.clone(), shape, &d), p));
+        let want_g = host(model::tokens_burn(to_device(c.goal.clone(), shape, &d), p));
+        assert!(rel(&tc, &want_c) <= 1e-6 && rel(&tg, &want_g) <= 1e-6, "tokens: {:e} {:e}", rel(&tc, &want_c), rel(&tg, &want_g));
+        let s = scores(&tc, &tg, c.b, t, e);
+        let want_s = host(model::scores_burn(to_device(want_c, [c.b, t, e], &d), to_device(want_g, [c.b, t, e], &d)));
+        assert!(rel(&s, &want_s) <= 1e-5, "scores: {:e}", rel(&s, &want_s));
+        (c.boxes.clone(), s)
+    }
+
+    #[test]
+    fn gradients_match_burn_autodiff() {
+        let d = device();
+        for (k, (config, b)) in configs().into_iter().enumerate() {
+            let c = case(config, b, k as u64 + 1);
+            let (boxes, s) = inputs(&c);
+            let mut params = Params::init(config, 3, &d).unwrap();
+            // burn's autodiff on the same inputs.
+            let leaves = params.leaves();
+            let t2 = config.box_features();
+            let logits = model::logits(&leaves, to_device(boxes.clone(), [b, 8], &d).autodiff(), to_device(s.clone(), [b, t2], &d).autodiff());
+            let loss = model::cross_entropy(logits.clone(), &c.labels);
+            let want_loss = host(loss.clone().without_autodiff())[0];
+            let want_logits = host(logits.without_autodiff());
+            let grads = loss.backward();
+            let want: Vec<Vec<f32>> = leaves.iter().map(|l| host(l.grad(&grads).unwrap())).collect();
+
+            let (got_loss, got_logits, got) = gradients(&mut params, &boxes, &s, &c.labels).unwrap();
+            assert!(((got_loss - want_loss) / want_loss).abs() <= 1e-6, "config {k}: loss {got_loss} vs {want_loss}");
+            assert!(rel(&got_logits, &want_logits) <= 1e-5, "config {k}: logits {:e}", rel(&got_logits, &want_logits));
+            assert_eq!(got.len(), want.len());
+            for (i, (g, w)) in got.iter().zip(&want).enumerate() {
+                let e = rel(g, w);
+                eprintln!("config {k}: gradient {i} ({} values): {e:.2e}", w.len());
+                assert!(w.iter().any(|x| *x != 0.0), "config {k}: gradient {i} is zero: the case tests nothing");
+                assert!(e <= 1e-4, "config {k}: gradient of parameter {i}: worst difference {e:e} of its largest value");
+            }
+        }
+    }
+
+    #[test]
+    fn training_steps_match_burn_autodiff() {
+        let d = device();
+        for (k, (config, b)) in configs().into_iter().enumerate() {
+            let mut fast = Params::init(config, 5, &d).unwrap();
+            let mut reference = fast.clone();
+            // The reference's lr. Adam divides by sqrt(v): an element whose gradient is
+            // near zero moves by O(lr) in a direction the rounding picks, so the
+            // weights can only be compared to a fraction of lr (the moments, below,
+            // carry the gradients' agreement without that normalisation).
+            let lr = 1e-4;
+            let (mut adam_f, mut adam_r) = (Adam::new(&fast, lr), Adam::new(&reference, lr));
+            let t2 = config.box_features();
+            for step in 0..6u64 {
+                let c = case(config, b, 10 + step);
+                let (boxes, s) = inputs(&c);
+                let (lf, pf) = train_step(&mut fast, &mut adam_f, &boxes, &s, &c.labels).unwrap();
+                let (lb, pb) = train_step_burn(&mut reference, &mut adam_r, to_device(boxes, [b, 8], &d), to_device(s, [b, t2], &d), &c.labels).unwrap();
+                assert!(((lf - lb) / lb).abs() <= 1e-5, "config {k} step {step}: loss {lf} vs {lb}");
+                assert_eq!(pf, pb, "config {k} step {step}: predictions");
+            }
+            assert_eq!(adam_f.step, adam_r.step);
+            let (mut worst, mut worst_m) = (0.0f32, 0.0f32);
+            for (i, (a, r)) in fast.tensors.iter().zip(&reference.tensors).enumerate() {
+                let dm = rel(&adam_f.m[i], &adam_r.m[i]).max(rel(&adam_f.v[i], &adam_r.v[i]));
+                worst_m = worst_m.max(dm);
+                assert!(dm <= 1e-5, "config {k}: moments of parameter {i}: {dm:e}");
+                let (a, r) = (host(a.clone()), host(r.clone()));
+                let dw = a.iter().zip(&r).fold(0.0f32, |m, (x, y)| m.max((x - y).abs()));
+                worst = worst.max(dw);
+                assert!(dw <= 0.2 * lr as f32, "config {k}: parameter {i} differs by {dw:e} after 6 steps");
+            }
+            eprintln!("config {k}: Adam's moments within {worst_m:.2e} (relative), weights within {worst:.2e}");
+        }
+    }
+
+    #[test]
+    fn bad_inputs_are_errors() {
+        let d = device();
+        let config = DecoderConfig { embed_dim: 4, pool_size: 2, box_hidden: 3, hidden: 5 };
+        let mut p = Params::init(config, 0, &d).unwrap();
+        let mut adam = Adam::new(&p, 1e-3);
+        let err = train_step(&mut p, &mut adam, &[0.0; 8], &[0.0; 15], &[[0, 1, 2]]).unwrap_err().to_string();
+        assert!(err.contains("score values (expected 16)"), "{err}");
+        let err = train_step(&mut p, &mut adam, &[0.0; 8], &[0.0; 16], &[[0, 3, 2]]).unwrap_err().to_string();
+        assert!(err.contains("outside"), "{err}");
+        let err = train_step(&mut p, &mut adam, &[], &[], &[]).unwrap_err().to_string();
+        assert!(err.contains("empty"), "{err}");
+        // Nothing was changed by the refused steps; the parameters are still usable.
+        assert_eq!(adam.step, 0);
+        assert_eq!(p.tensors.len(), 14);
+        train_step(&mut p, &mut adam, &[1.0; 8], &[0.5; 16], &[[0, 1, 2]]).unwrap();
+        assert_eq!(adam.step, 1);
+    }
+}
