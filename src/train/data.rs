@@ -83,22 +83,18 @@ impl Prepared {
             }
         }
         let mut tokens = Vec::with_capacity(datasets.len());
-        for d in &datasets {
+        let mut datasets = datasets;
+        for d in &mut datasets {
             let goal = tokens_of(std::iter::once(d.goal_embedding.clone()), shape, pool, device)?;
             let mut trajectories = Vec::with_capacity(d.trajectories.len());
-            for traj in &d.trajectories {
+            for traj in &mut d.trajectories {
                 trajectories.push(tokens_of((0..traj.steps()).map(|i| traj.embeddings.row(i)), shape, pool, device)?);
+                // The raw embeddings are not needed any more: unmap them at once, so that the
+                // pages read stop counting in this process's memory (one trajectory mapped at a time).
+                traj.embeddings = Rows::from_f32(Vec::new(), 0, traj.embeddings.len());
                 progress(traj.steps());
             }
             tokens.push(DatasetTokens { goal, trajectories });
-        }
-        // The raw embeddings are not needed any more: unmap them, so that the
-        // pages read stop counting in this process's memory.
-        let mut datasets = datasets;
-        for d in &mut datasets {
-            for traj in &mut d.trajectories {
-                traj.embeddings = Rows::from_f32(Vec::new(), 0, traj.embeddings.len());
-            }
         }
         Ok(Prepared { datasets, tokens, t: pool * pool, c: shape[0] })
     }
