@@ -4,7 +4,6 @@
 //! bundled photographs. One definition serves both timers, so the Rust and
 //! PyTorch sides time the same work.
 
-use std::path::Path;
 use std::time::Instant;
 
 use burn::tensor::{Device, Distribution, Tensor, TensorData};
@@ -65,9 +64,9 @@ pub fn chair_prompt() -> TextInput {
     TextInput { input_ids: ids, attention_mask: mask, rows: 1, len: 16 }
 }
 
-/// The bundled view sets (`goal`, `moved`).
+/// The bundled view sets (`goal`, `moved`), built into the binary.
 pub fn bundled_views(set: &str) -> Result<ViewSet> {
-    ViewSet::from_dir(Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/e2e/views").join(set))
+    crate::pipeline::views::bundled(set)
 }
 
 /// Builds the case's models and inputs (seed 0), ready to run.

@@ -169,12 +169,12 @@ enum Command {
         /// Weights directory; used when it holds all four checkpoints.
         #[arg(long, default_value = "weights")]
         weights: PathBuf,
-        /// Goal views.
-        #[arg(long, default_value = concat!(env!("CARGO_MANIFEST_DIR"), "/tests/fixtures/e2e/views/goal"))]
-        goal: PathBuf,
-        /// Current views.
-        #[arg(long, default_value = concat!(env!("CARGO_MANIFEST_DIR"), "/tests/fixtures/e2e/views/moved"))]
-        current: PathBuf,
+        /// Goal views (default: the bundled goal photographs, built into the binary).
+        #[arg(long)]
+        goal: Option<PathBuf>,
+        /// Current views (default: the bundled photographs of a moved robot, built into the binary).
+        #[arg(long)]
+        current: Option<PathBuf>,
         /// The target object.
         #[arg(long, default_value = "chair")]
         prompt: String,
@@ -215,18 +215,20 @@ fn has_weights(dir: &Path) -> bool {
     ["dinov2", "owlv2", "sam2", "decoder"].iter().all(|m| dir.join(m).join("config.json").is_file())
 }
 
-/// Set goal, step once, print the JSON (and debug images).
+/// Set goal, step once, print the JSON (and debug images). A view directory left out is the
+/// bundled set of that name (`goal`, `moved`), built into the binary.
 fn one_step(
     mut policy: Policy,
     mut timings: Timings,
-    goal: &Path,
-    current: &Path,
+    goal: Option<&Path>,
+    current: Option<&Path>,
     prompt: &str,
     previous_box: Option<[f32; 4]>,
     debug_dir: Option<&Path>,
 ) -> lastmeter::Result<serde_json::Value> {
-    let goal_views = timings.time("load_goal_views", || ViewSet::from_dir(goal))?;
-    let current_views = timings.time("load_current_views", || ViewSet::from_dir(current))?;
+    let load = |dir: Option<&Path>, bundled: &str| dir.map_or_else(|| lastmeter::pipeline::views::bundled(bundled), ViewSet::from_dir);
+    let goal_views = timings.time("load_goal_views", || load(goal, "goal"))?;
+    let current_views = timings.time("load_current_views", || load(current, "moved"))?;
     let t = Instant::now();
     policy.set_goal(&goal_views, prompt)?;
     timings.push("goal", t.elapsed().as_secs_f64() * 1e3);
@@ -274,7 +276,7 @@ fn run(cli: Cli) -> lastmeter::Result<()> {
                 Some(&[x1, y1, x2, y2]) => Some([x1, y1, x2, y2]),
                 Some(b) => return Err(lastmeter::Error::Input(format!("--previous-box: {} values, expected 4 (x1,y1,x2,y2)", b.len()))),
             };
-            let json = one_step(p, timings, &goal, &current, &prompt, previous, debug_dir.as_deref())?;
+            let json = one_step(p, timings, Some(&goal), Some(&current), &prompt, previous, debug_dir.as_deref())?;
             println!("{json}");
             Ok(())
         }
@@ -282,7 +284,7 @@ fn run(cli: Cli) -> lastmeter::Result<()> {
             let device = policy.compute.init()?;
             let mut p = Policy::load(&weights, &device, policy.config())?;
             eprintln!("lastmeter serve: models loaded from {}; reading JSON lines on stdin", weights.display());
-            lastmeter::serve::serve(&mut p, std::io::stdin().lock(), std::io::stdout().lock())
+            lastmeter::serve::serve_stdio(&mut p).map(|_| ())
         }
         Command::Bench { case, runs, warmup, compute } => {
             let device = compute.init()?;
@@ -307,7 +309,7 @@ fn run(cli: Cli) -> lastmeter::Result<()> {
                 timings.time("random_models", || Models::random_real(seed, &device))?
             };
             let p = Policy::new(models, policy.config());
-            let mut json = one_step(p, timings, &goal, &current, &prompt, None, debug_dir.as_deref())?;
+            let mut json = one_step(p, timings, goal.as_deref(), current.as_deref(), &prompt, None, debug_dir.as_deref())?;
             json["weights"] = if real { weights.display().to_string().into() } else { format!("random (seed {seed}): the action is meaningless").into() };
             println!("{}", serde_json::to_string_pretty(&json).expect("json"));
             Ok(())

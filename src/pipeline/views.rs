@@ -29,6 +29,14 @@ pub struct ViewSet {
     views: Vec<RgbImage>,
 }
 
+/// The largest side of an image accepted as a view, in pixels (a claimed size above it is refused
+/// before anything is allocated).
+pub const MAX_VIEW_SIDE: u32 = 16384;
+/// The most memory the decoder of one view may allocate (256 MiB: a 16384 x 5461 RGB image).
+pub const MAX_VIEW_DECODE_BYTES: u64 = 256 << 20;
+/// The largest view file read (64 MiB); a bigger one is refused without being read.
+pub const MAX_VIEW_FILE_BYTES: u64 = 64 << 20;
+
 /// Where a view came from, for error messages.
 fn label(source: &Path) -> String {
     source.display().to_string()
@@ -36,9 +44,25 @@ fn label(source: &Path) -> String {
 
 /// Decodes one image (JPEG or PNG, any size) and brings it to 640 x 480 RGB.
 /// `source` names it in errors (a path, or e.g. `view 2 (base64)`).
+///
+/// The decoder is bounded: a side above [`MAX_VIEW_SIDE`] or a decoded size above
+/// [`MAX_VIEW_DECODE_BYTES`] is an error, found from the header before the pixels are allocated.
 pub fn decode_view(bytes: &[u8], source: &Path) -> Result<RgbImage> {
-    let img = image::load_from_memory(bytes)
-        .map_err(|e| Error::Input(format!("{}: cannot decode the image (JPEG or PNG expected): {e}", label(source))))?;
+    let cannot = |e: &dyn std::fmt::Display| Error::Input(format!("{}: cannot decode the image (JPEG or PNG expected): {e}", label(source)));
+    let mut reader = image::ImageReader::new(std::io::Cursor::new(bytes)).with_guessed_format().map_err(|e| cannot(&e))?;
+    let mut limits = image::Limits::default();
+    limits.max_image_width = Some(MAX_VIEW_SIDE);
+    limits.max_image_height = Some(MAX_VIEW_SIDE);
+    limits.max_alloc = Some(MAX_VIEW_DECODE_BYTES);
+    reader.limits(limits);
+    let img = reader.decode().map_err(|e| match e {
+        image::ImageError::Limits(_) => Error::Input(format!(
+            "{}: the image is too large: {e} (at most {MAX_VIEW_SIDE} pixels a side and {} MiB decoded)",
+            label(source),
+            MAX_VIEW_DECODE_BYTES >> 20
+        )),
+        e => cannot(&e),
+    })?;
     if img.width() == 0 || img.height() == 0 {
         return Err(Error::Input(format!("{}: the image is empty", label(source))));
     }
@@ -54,6 +78,59 @@ pub fn resize_view(img: RgbImage) -> RgbImage {
     }
     let data = resize_u8(img.as_raw(), 3, (h, w), (VIEW_HEIGHT, VIEW_WIDTH), U8Kernel::Pillow);
     RgbImage::from_raw(VIEW_WIDTH as u32, VIEW_HEIGHT as u32, data).expect("resize_u8 returns 640 x 480 x 3 bytes")
+}
+
+/// Reads a view file: a regular file of at most [`MAX_VIEW_FILE_BYTES`] (a device, a FIFO or a
+/// directory is refused without being read, so `/dev/zero` or a pipe cannot hang or fill memory).
+pub fn read_view_file(path: &Path) -> Result<Vec<u8>> {
+    use std::io::Read;
+    let file = std::fs::File::open(path).map_err(|e| Error::io(path, e))?;
+    let meta = file.metadata().map_err(|e| Error::io(path, e))?;
+    if !meta.is_file() {
+        return Err(Error::Input(format!("{}: not a regular file (a view must be a JPEG or PNG file)", path.display())));
+    }
+    if meta.len() > MAX_VIEW_FILE_BYTES {
+        return Err(Error::Input(format!(
+            "{}: {} bytes, more than the {} MiB a view file may have",
+            path.display(),
+            meta.len(),
+            MAX_VIEW_FILE_BYTES >> 20
+        )));
+    }
+    let mut bytes = Vec::with_capacity(meta.len() as usize);
+    // A file growing while it is read still stops at the limit.
+    file.take(MAX_VIEW_FILE_BYTES + 1).read_to_end(&mut bytes).map_err(|e| Error::io(path, e))?;
+    if bytes.len() as u64 > MAX_VIEW_FILE_BYTES {
+        return Err(Error::Input(format!("{}: more than the {} MiB a view file may have", path.display(), MAX_VIEW_FILE_BYTES >> 20)));
+    }
+    Ok(bytes)
+}
+
+/// The photographs `lastmeter demo` and `lastmeter bench` run on, built into the binary (the e2e
+/// fixture's `goal` and `moved` view sets, 0.3 MB of PNG), so that a binary copied to another
+/// machine runs them with nothing beside it.
+pub fn bundled(set: &str) -> Result<ViewSet> {
+    macro_rules! set {
+        ($name:literal) => {
+            [
+                include_bytes!(concat!("../../tests/fixtures/e2e/views/", $name, "/0.png")).as_slice(),
+                include_bytes!(concat!("../../tests/fixtures/e2e/views/", $name, "/1.png")).as_slice(),
+                include_bytes!(concat!("../../tests/fixtures/e2e/views/", $name, "/2.png")).as_slice(),
+                include_bytes!(concat!("../../tests/fixtures/e2e/views/", $name, "/3.png")).as_slice(),
+            ]
+        };
+    }
+    let files: [&[u8]; NUM_VIEWS] = match set {
+        "goal" => set!("goal"),
+        "moved" => set!("moved"),
+        other => return Err(Error::Input(format!("no bundled view set {other:?}: expected goal or moved"))),
+    };
+    let views = files
+        .iter()
+        .enumerate()
+        .map(|(i, b)| decode_view(b, Path::new(&format!("<bundled {set} view {i}>"))))
+        .collect::<Result<Vec<_>>>()?;
+    ViewSet::new(views)
 }
 
 /// The file of view `i` in `dir`: `i.jpg`, `i.jpeg` or `i.png` (exactly one of them).
@@ -99,7 +176,7 @@ impl ViewSet {
         }
         let views = paths
             .iter()
-            .map(|p| std::fs::read(p).map_err(|e| Error::io(p, e)).and_then(|b| decode_view(&b, p)))
+            .map(|p| read_view_file(p).and_then(|b| decode_view(&b, p)))
             .collect::<Result<Vec<_>>>()?;
         Ok(ViewSet { views })
     }
