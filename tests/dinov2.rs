@@ -34,7 +34,8 @@ fn parity_ndarray() {
 #[cfg(feature = "wgpu")]
 #[test]
 fn parity_wgpu() {
-    parity_on("wgpu", &lastmeter::device::parse("wgpu").unwrap(), 1e-3);
+    let Some(device) = common::wgpu_device() else { return };
+    parity_on("wgpu", &device, 1e-3);
 }
 
 /// The real ViT-L/14-reg4 architecture (random weights) on one 476x476 view.

@@ -302,8 +302,8 @@ fn bad_step_inputs_are_clear_errors() {
 #[cfg(feature = "wgpu")]
 #[test]
 fn step_on_wgpu_matches_pytorch() {
+    let Some(device) = common::wgpu_device() else { return };
     let c = case("moved");
-    let device = lastmeter::device::parse("wgpu").unwrap();
     let mut p = Policy::new(Models::load(root().join("weights"), &device).unwrap(), PolicyConfig::default());
     let goal = ViewSet::from_dir(root().join(c["goal"].as_str().unwrap())).unwrap();
     let current = ViewSet::from_dir(root().join(c["current"].as_str().unwrap())).unwrap();

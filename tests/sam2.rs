@@ -50,7 +50,8 @@ fn parity_ndarray() {
 #[cfg(feature = "wgpu")]
 #[test]
 fn parity_wgpu() {
-    parity_on("wgpu", &lastmeter::device::parse("wgpu").unwrap(), 1e-2);
+    let Some(device) = common::wgpu_device() else { return };
+    parity_on("wgpu", &device, 1e-2);
 }
 
 fn take(file: &mut TensorFile, key: &str) -> HostTensor {

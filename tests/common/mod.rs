@@ -33,8 +33,25 @@ pub fn devices(cpu_tol: f32) -> Vec<(&'static str, Device, f32)> {
     #[cfg(feature = "ndarray")]
     v.push(("ndarray", lastmeter::device::ndarray(), cpu_tol));
     #[cfg(feature = "wgpu")]
-    v.push(("wgpu", lastmeter::device::parse("wgpu").unwrap(), cpu_tol * 10.0));
+    if let Some(device) = wgpu_device() {
+        v.push(("wgpu", device, cpu_tol * 10.0));
+    }
     v
+}
+
+/// The wgpu device; on a machine without a wgpu adapter (no Vulkan/OpenGL driver), `None`
+/// after printing "skipped: no wgpu adapter", so the wgpu tests pass there loudly, unless
+/// `LASTMETER_REQUIRE_WGPU=1` (set by `.ci/run`, where lavapipe is installed): then it fails.
+#[cfg(feature = "wgpu")]
+pub fn wgpu_device() -> Option<Device> {
+    match lastmeter::device::parse("wgpu") {
+        Ok(device) => Some(device),
+        Err(e) => {
+            assert!(std::env::var("LASTMETER_REQUIRE_WGPU").as_deref() != Ok("1"), "LASTMETER_REQUIRE_WGPU=1, but: {e}");
+            eprintln!("skipped: no wgpu adapter ({e})");
+            None
+        }
+    }
 }
 
 /// INTERFACES.md's error: max |got - expected| / max(1, max |expected|).
