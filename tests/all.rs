@@ -10,6 +10,7 @@ mod e2e;
 mod interpolate;
 mod object_embedding;
 mod owlv2;
+mod robot;
 mod sam2;
 mod serve;
 mod train;
