@@ -249,6 +249,7 @@ def main():
     ap.add_argument("--steps", type=int, default=200, help="good step requests")
     ap.add_argument("--bad-every", type=int, default=4, help="one bad request after every N good steps")
     ap.add_argument("--warmup", type=int, default=None, help="steps before the warm-up RSS (default: max(20, steps/10))")
+    ap.add_argument("--max-seconds", type=float, default=None, help="stop the steps after this long (the report says how many ran)")
     ap.add_argument("--no-disconnects", action="store_true", help="skip the clients that go away mid-request")
     ap.add_argument("--json", action="store_true", help="print the report as one JSON line")
     args = ap.parse_args()
@@ -278,7 +279,11 @@ def main():
     rss_samples = []
     after_bad = None  # name of the last bad request, until a good one is served
     per_kind = {name: 0 for name, *_ in bad}
+    steps_done = 0
     for i in range(args.steps):
+        if args.max_seconds is not None and time.time() - t_start > args.max_seconds:
+            break
+        steps_done += 1
         form, views = good[i % len(good)]
         req = {"id": i, "cmd": "step", "views": views}
         t = time.perf_counter()
@@ -292,7 +297,7 @@ def main():
         if i + 1 == warmup:
             rss_warm, fds_warm = rss_kib(pid), open_fds(pid)
         if i % 100 == 0:
-            rss_samples.append(rss_kib(pid))
+            rss_samples.append((i, rss_kib(pid), open_fds(pid)))
         # Episode bookkeeping: a reset now and then, a new goal less often.
         if i % 37 == 36:
             r = s.send({"id": f"reset{i}", "cmd": "reset"})
@@ -331,7 +336,8 @@ def main():
     disconnects = 0 if args.no_disconnects else disconnect_cases(args.lastmeter, args.weights, args.views, failures)
     lat = sorted(latencies)
     report = {
-        "steps": args.steps,
+        "steps": steps_done,
+        "steps_asked": args.steps,
         "bad_requests": bad_count,
         "bad_answered": bad_answered,
         "bad_kinds": len([k for k, v in per_kind.items() if v]) + 1,
@@ -340,7 +346,8 @@ def main():
         "rss_kib_start": rss_start,
         "rss_kib_warm": rss_warm,
         "rss_kib_end": rss_end,
-        "rss_kib_max_sampled": max(rss_samples + [rss_end]),
+        "rss_kib_max_sampled": max([r for _, r, _ in rss_samples] + [rss_end]),
+        "samples_every_100_steps": [[i, r, f] for i, r, f in rss_samples],
         "rss_growth_after_warmup_pct": round(100.0 * (rss_end - rss_warm) / rss_warm, 3),
         "fds_start": fds_start,
         "fds_warm": fds_warm,

@@ -33,8 +33,10 @@ pub fn devices(cpu_tol: f32) -> Vec<(&'static str, Device, f32)> {
     #[cfg(feature = "ndarray")]
     v.push(("ndarray", lastmeter::device::ndarray(), cpu_tol));
     #[cfg(feature = "wgpu")]
-    if let Some(device) = wgpu_device() {
-        v.push(("wgpu", device, cpu_tol * 10.0));
+    {
+        if let Some(device) = wgpu_device() {
+            v.push(("wgpu", device, cpu_tol * 10.0));
+        }
     }
     v
 }
