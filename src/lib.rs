@@ -17,6 +17,7 @@ pub mod nn;
 pub mod pipeline;
 pub mod runtime;
 pub mod serve;
+pub mod sim;
 pub mod train;
 
 pub use error::{Error, Result};

@@ -201,6 +201,11 @@ enum Command {
         #[command(flatten)]
         compute: ComputeArgs,
     },
+    /// The closed-loop simulator: collect demonstrations, render views, score rollouts (src/sim/).
+    Sim {
+        #[command(subcommand)]
+        command: lastmeter::sim::SimCommand,
+    },
     /// Accuracy, per-head accuracy and confusion matrices of a decoder checkpoint on embeddings.
     Validate {
         #[command(flatten)]
@@ -254,6 +259,7 @@ fn run(cli: Cli) -> lastmeter::Result<()> {
                 std::process::exit(130)
             }
         }
+        Command::Sim { command } => lastmeter::sim::run(command),
         Command::Validate { args, compute } => lastmeter::train::cli::validate(&args, &compute.init()?),
         Command::Infer { model, checkpoint, inputs, output, compute } => {
             let device = compute.init()?;

@@ -12,4 +12,5 @@ mod object_embedding;
 mod owlv2;
 mod sam2;
 mod serve;
+mod sim;
 mod train;

@@ -380,13 +380,24 @@ impl Policy {
     /// Computes the goal once (text embedding of the prompt, goal detection, mask,
     /// box and object embedding) and starts a new episode.
     pub fn set_goal(&mut self, views: &ViewSet, prompt: &str) -> Result<&Goal> {
+        self.set_goal_inner(views, prompt, None)
+    }
+
+    /// [`Policy::set_goal`] with the target's mask given (e.g. a simulator's ground truth)
+    /// instead of detected and segmented: the detection becomes the mask's tight box
+    /// (score 1), nothing when the mask is empty; DINOv2 and the object embedding run as usual.
+    pub fn set_goal_with_mask(&mut self, views: &ViewSet, prompt: &str, mask: &Mask) -> Result<&Goal> {
+        self.set_goal_inner(views, prompt, Some(mask))
+    }
+
+    fn set_goal_inner(&mut self, views: &ViewSet, prompt: &str, given: Option<&Mask>) -> Result<&Goal> {
         let prompt = normalize_prompt(prompt)?;
         let mut timings = Timings::default();
         let text = timings.time("text", || {
             let input = self.models.tokenizer.encode(&[prompt.as_str()])?;
             self.models.owlv2.encode_text(&input)
         })?;
-        let observation = self.observe(views, &text, None)?;
+        let observation = self.observe_inner(views, &text, None, given)?;
         timings.0.extend(observation.timings.0.iter().cloned());
         self.goal = Some(Goal { prompt, text, observation, timings });
         self.reset();
@@ -395,12 +406,22 @@ impl Policy {
 
     /// One control step on the current views (steps 1-7), updating the episode state.
     pub fn step(&mut self, views: &ViewSet) -> Result<StepOutcome> {
+        self.step_inner(views, None)
+    }
+
+    /// [`Policy::step`] with the target's mask given instead of detected and segmented
+    /// (see [`Policy::set_goal_with_mask`]); everything after segmentation is unchanged.
+    pub fn step_with_mask(&mut self, views: &ViewSet, mask: &Mask) -> Result<StepOutcome> {
+        self.step_inner(views, Some(mask))
+    }
+
+    fn step_inner(&mut self, views: &ViewSet, given: Option<&Mask>) -> Result<StepOutcome> {
         let goal = self.goal.as_ref().ok_or_else(|| Error::Input("step before set_goal: no goal is set".into()))?;
         let previous = match self.config.box_choice {
             BoxChoice::ClosestToPrevious => self.previous_box,
             BoxChoice::HighestScore => None,
         };
-        let current = self.observe(views, &goal.text, previous)?;
+        let current = self.observe_inner(views, &goal.text, previous, given)?;
         let mut timings = current.timings.clone();
         let goal_box = goal.observation.box_or_zeros();
         let d = &self.models.decoder;
@@ -439,10 +460,27 @@ impl Policy {
     /// Steps 1-5 on one view set with the prompt's text embedding; `previous`
     /// is the box [`BoxChoice::ClosestToPrevious`] compares with.
     pub fn observe(&self, views: &ViewSet, text: &TextEmbeds, previous: Option<[f32; 4]>) -> Result<Observation> {
+        self.observe_inner(views, text, previous, None)
+    }
+
+    /// [`Policy::observe`], or with `given` the mask taken as it is in place of
+    /// detection and segmentation (the simulator's ground-truth perception).
+    fn observe_inner(&self, views: &ViewSet, text: &TextEmbeds, previous: Option<[f32; 4]>, given: Option<&Mask>) -> Result<Observation> {
         let m = &self.models;
         let mut timings = Timings::default();
-        let panorama = views.panorama_chw();
         let (ph, pw) = (PANORAMA_HEIGHT, PANORAMA_WIDTH);
+        if let Some(mask) = given {
+            if (mask.height(), mask.width()) != (ph, pw) {
+                return Err(Error::Input(format!("given mask is {}x{}, expected the panorama's {ph}x{pw}", mask.height(), mask.width())));
+            }
+            let detection = mask.tight_box().map(|b| Detection { score: 1.0, label: 0, bbox: b.to_f32(), index: 0 });
+            let n = usize::from(detection.is_some());
+            let mask = mask.clone();
+            let (features, views_encoded) = timings.time("features", || self.features(views, &mask))?;
+            let object = timings.time("object_embedding", || object_embedding(features, &mask))?;
+            return Ok(Observation { detections: n, kept: n, detection, mask, object, views_encoded, timings });
+        }
+        let panorama = views.panorama_chw();
 
         let (detections, kept, detection) = timings.time("detect", || {
             let s = m.owlv2.config.vision_config.image_size;

@@ -33,6 +33,10 @@ pub struct ExtractArgs {
     /// Detection score threshold.
     #[arg(long, default_value_t = 0.2)]
     pub threshold: f32,
+    /// Where the target masks come from: `models` (OWLv2 + SAM2) or `given` (each view
+    /// directory's mask.png, as `lastmeter sim collect` writes the renderer's ground truth).
+    #[arg(long, default_value = "models", value_parser = ["models", "given"])]
+    pub masks: String,
 }
 
 /// `lastmeter train EMB... --val EMB --out RUN`.
@@ -116,6 +120,7 @@ pub fn extract(a: &ExtractArgs, device: &Device) -> Result<()> {
         undetected,
         policy: PolicyConfig { threshold: a.threshold, ..PolicyConfig::default() },
         progress: progress(),
+        given_masks: a.masks == "given",
     };
     let summary = extract::extract(&opts, device)?;
     println!("{}", summary.to_json(&a.out));

@@ -62,6 +62,29 @@ pub struct ExtractOptions {
     pub policy: PolicyConfig,
     /// Draw a progress bar (on a terminal).
     pub progress: bool,
+    /// Take each view set's target mask from `mask.png` beside its views (what `lastmeter sim
+    /// collect` writes: the renderer's ground truth, panorama size) instead of OWLv2 + SAM2.
+    pub given_masks: bool,
+}
+
+/// The file `--masks given` reads in each view directory.
+pub const MASK_FILE: &str = "mask.png";
+
+/// Reads `dir/mask.png`: a 1920 x 640 greyscale PNG, non-zero = the target.
+pub fn read_mask(dir: &Path) -> Result<crate::pipeline::Mask> {
+    use crate::pipeline::views::{PANORAMA_HEIGHT, PANORAMA_WIDTH};
+    let p = dir.join(MASK_FILE);
+    let bytes = std::fs::read(&p).map_err(|e| Error::io(&p, e))?;
+    let img = image::load_from_memory(&bytes).map_err(|e| Error::Input(format!("{}: cannot decode the mask PNG: {e}", p.display())))?.to_luma8();
+    if (img.height() as usize, img.width() as usize) != (PANORAMA_HEIGHT, PANORAMA_WIDTH) {
+        return Err(Error::Input(format!(
+            "{}: mask is {}x{} (width x height), expected the panorama's {PANORAMA_WIDTH}x{PANORAMA_HEIGHT}",
+            p.display(),
+            img.width(),
+            img.height()
+        )));
+    }
+    crate::pipeline::Mask::new(PANORAMA_HEIGHT, PANORAMA_WIDTH, img.as_raw().iter().map(|&v| v != 0).collect())
 }
 
 /// One trajectory of the dataset, checked.
@@ -172,7 +195,11 @@ pub fn extract(opts: &ExtractOptions, device: &burn::tensor::Device) -> Result<E
     let channels = policy.models().decoder.config.embed_dim;
 
     let goal_views = ViewSet::from_dir(opts.dataset.join("Goal_Images")).map_err(|e| Error::Input(format!("goal: {e}")))?;
-    let goal = policy.set_goal(&goal_views, &prompt)?;
+    let goal = if opts.given_masks {
+        policy.set_goal_with_mask(&goal_views, &prompt, &read_mask(&opts.dataset.join("Goal_Images"))?)?
+    } else {
+        policy.set_goal(&goal_views, &prompt)?
+    };
     let gobs = goal.observation.clone();
     if gobs.detection.is_none() {
         match opts.undetected {
@@ -213,7 +240,12 @@ pub fn extract(opts: &ExtractOptions, device: &burn::tensor::Device) -> Result<E
             let at = |e: Error| Error::Input(format!("trajectory {}, step {s}: {e}", p.name));
             let views = ViewSet::from_dir(opts.dataset.join(&p.name).join(s)).map_err(at)?;
             policy.reset();
-            let outcome = policy.step(&views).map_err(at)?;
+            let outcome = if opts.given_masks {
+                let mask = read_mask(&opts.dataset.join(&p.name).join(s)).map_err(at)?;
+                policy.step_with_mask(&views, &mask).map_err(at)?
+            } else {
+                policy.step(&views).map_err(at)?
+            };
             let obs = &outcome.current;
             if obs.detection.is_none() {
                 summary.undetected.push((p.name.clone(), s.clone()));

@@ -1,0 +1,184 @@
+//! `lastmeter sim collect --scene S --out DATASET [--subset N]`: expert demonstrations in the
+//! reference's dataset layout (SPEC.md §3), as its `experiment/trajectory_collector.py` records
+//! them on the robot.
+//!
+//! ```text
+//! DATASET/target_object.txt          the scene's prompt
+//! DATASET/Goal_Images/{0,1,2,3}.jpg  the views at the goal pose
+//! DATASET/NNN/SS/{0,1,2,3}.jpg       trajectory NNN (000, 001, ...), step SS (00, 01, ...)
+//! DATASET/NNN/actions.csv            one "a_x a_y a_theta" line per step (numpy's savetxt fmt '%d')
+//! DATASET/.../mask.png               beside every view set: the target's ground-truth mask (panorama)
+//! DATASET/sim_collection.json        lastmeter's record: scene, starts, poses, final errors, tau_CoM
+//! ```
+//!
+//! Per step, as the collector: record the views, compute the expert's action, execute it; the
+//! trajectory ends with the first stop (1, 1, 1), which is recorded. The extra file at the top
+//! is not an all-digit directory, so the reference's loaders (and `lastmeter extract`) skip it.
+//! Trajectories are numbered in the order of the starts used (radius, then approach angle, then
+//! heading, as the collector loops); `--subset N` takes N of the 715 spread evenly over that list.
+//!
+//! `tau_com` in the record is the largest distance (panorama pixels) between the centre of mass
+//! of the target's ground-truth mask in a trajectory's final observation and in the goal
+//! observation: SPEC.md §4's tau_CoM for these trajectories.
+
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use serde_json::{Value, json};
+
+use super::expert::{self, Start};
+use super::render::{self, Render};
+use super::scene::{Pose, Scene};
+use crate::error::{Error, Result};
+use crate::pipeline::center_of_mass;
+use crate::pipeline::views::NUM_VIEWS;
+use crate::train::write_atomic;
+
+/// File name of the collection record.
+pub const RECORD_FILE: &str = "sim_collection.json";
+/// JPEG quality of the recorded views.
+pub const JPEG_QUALITY: u8 = 90;
+/// Steps after which the expert is taken to be stuck (it needs at most ~20 from the paper's starts).
+pub const MAX_EXPERT_STEPS: usize = 100;
+
+/// Options of `sim collect`.
+#[derive(Debug, Clone)]
+pub struct CollectOptions {
+    /// The scene file.
+    pub scene: PathBuf,
+    /// The dataset directory to create (must not exist or be empty).
+    pub out: PathBuf,
+    /// Only this many of the 715 training starts, spread evenly.
+    pub subset: Option<usize>,
+}
+
+/// Encodes an image as JPEG bytes.
+pub fn jpeg_bytes(img: &image::RgbImage, what: &Path) -> Result<Vec<u8>> {
+    let mut bytes = Vec::new();
+    image::codecs::jpeg::JpegEncoder::new_with_quality(&mut bytes, JPEG_QUALITY)
+        .encode_image(img)
+        .map_err(|e| Error::Input(format!("{}: cannot encode JPEG: {e}", what.display())))?;
+    Ok(bytes)
+}
+
+/// Writes the four views of a render as `dir/{0..3}.jpg`, and the target's ground-truth mask
+/// as `dir/mask.png` (1920 x 640, 255 = target; what `lastmeter extract --masks given` reads).
+pub fn write_views(dir: &Path, r: &Render) -> Result<()> {
+    std::fs::create_dir_all(dir).map_err(|e| Error::io(dir, e))?;
+    for (i, v) in r.views.iter().enumerate() {
+        let p = dir.join(format!("{i}.jpg"));
+        std::fs::write(&p, jpeg_bytes(&v.image, &p)?).map_err(|e| Error::io(&p, e))?;
+    }
+    let m = r.target_mask();
+    let img = image::GrayImage::from_raw(m.width() as u32, m.height() as u32, m.data().iter().map(|&b| if b { 255 } else { 0 }).collect())
+        .expect("mask size");
+    let p = dir.join(crate::train::extract::MASK_FILE);
+    img.save_with_format(&p, image::ImageFormat::Png).map_err(|e| Error::Input(format!("{}: cannot write PNG: {e}", p.display())))
+}
+
+/// `|c_a - c_b|` of two masks' centres of mass (panorama pixels); `None` when one is empty.
+pub fn com_distance(a: &crate::pipeline::Mask, b: &crate::pipeline::Mask) -> Option<f64> {
+    let (ca, cb) = (center_of_mass(a)?, center_of_mass(b)?);
+    Some((ca.0 - cb.0).hypot(ca.1 - cb.1))
+}
+
+fn pose_json(p: &Pose) -> Value {
+    json!({"x": p.x, "y": p.y, "yaw_deg": p.yaw.to_degrees()})
+}
+
+/// The starts `--subset` selects, with their index among the 715.
+pub fn selected_starts(subset: Option<usize>) -> Result<Vec<(usize, Start)>> {
+    let all = expert::training_starts();
+    match subset {
+        Some(0) => Err(Error::Input("--subset 0: expected at least 1 trajectory".into())),
+        Some(n) => Ok(expert::subset(&all, n)),
+        None => Ok(expert::subset(&all, all.len())),
+    }
+}
+
+/// Runs the collection; returns the record written to `sim_collection.json`.
+pub fn collect(opts: &CollectOptions) -> Result<Value> {
+    let started = Instant::now();
+    let scene = Scene::load(&opts.scene)?;
+    let starts = selected_starts(opts.subset)?;
+    let out = &opts.out;
+    if out.exists() {
+        let mut entries = std::fs::read_dir(out).map_err(|e| Error::io(out, e))?;
+        if entries.next().is_some() {
+            return Err(Error::Input(format!("{}: exists and is not empty; collect into a new directory", out.display())));
+        }
+    }
+    std::fs::create_dir_all(out).map_err(|e| Error::io(out, e))?;
+    write_atomic(&out.join("target_object.txt"), format!("{}\n", scene.prompt()).as_bytes())?;
+    let goal = scene.goal;
+    let goal_render = render::render(&scene, &goal);
+    write_views(&out.join("Goal_Images"), &goal_render)?;
+    let goal_mask = goal_render.target_mask();
+    if goal_mask.is_empty() {
+        return Err(Error::Input(format!("{}: the target is not visible from the goal pose", scene.path.display())));
+    }
+
+    let mut trajectories = Vec::new();
+    let (mut steps_total, mut render_s, mut outside) = (0usize, 0.0f64, 0usize);
+    let mut tau: Option<f64> = None;
+    for (k, (index, start)) in starts.iter().enumerate() {
+        let name = format!("{k:03}");
+        let dir = out.join(&name);
+        let traj = expert::expert_trajectory(&start.pose(&goal), &goal, MAX_EXPERT_STEPS)
+            .ok_or_else(|| Error::Input(format!("trajectory {name} ({start:?}): the expert did not stop within {MAX_EXPERT_STEPS} steps")))?;
+        let mut csv = String::new();
+        let mut last_mask = None;
+        for (s, (pose, action)) in traj.iter().enumerate() {
+            let t = Instant::now();
+            let r = render::render(&scene, pose);
+            render_s += t.elapsed().as_secs_f64();
+            write_views(&dir.join(format!("{s:02}")), &r)?;
+            let [x, y, th] = action.classes();
+            csv.push_str(&format!("{x} {y} {th}\n"));
+            if s + 1 == traj.len() {
+                last_mask = Some(r.target_mask());
+            }
+        }
+        write_atomic(&dir.join("actions.csv"), csv.as_bytes())?;
+        steps_total += traj.len();
+        let final_pose = traj.last().expect("at least one step").0;
+        let err = final_pose.relative_to(&goal);
+        let (trans, yaw) = (err.x.hypot(err.y), err.yaw.abs());
+        // The paper's collection tolerance; with exact execution the expert always meets it.
+        let within = trans <= 0.2 && yaw <= 6f64.to_radians();
+        outside += usize::from(!within);
+        let d_com = last_mask.as_ref().and_then(|m| com_distance(m, &goal_mask));
+        if let Some(d) = d_com {
+            tau = Some(tau.map_or(d, |t: f64| t.max(d)));
+        }
+        trajectories.push(json!({
+            "name": name,
+            "start_index": index,
+            "start": start,
+            "steps": traj.len(),
+            "poses": traj.iter().map(|(p, _)| pose_json(p)).collect::<Vec<_>>(),
+            "final_translation_error_m": trans,
+            "final_yaw_error_deg": yaw.to_degrees(),
+            "within_tolerance": within,
+            "final_d_com_px": d_com,
+        }));
+        if (k + 1) % 25 == 0 || k + 1 == starts.len() {
+            eprintln!("sim collect: {}/{} trajectories, {steps_total} steps, {:.0} s", k + 1, starts.len(), started.elapsed().as_secs_f64());
+        }
+    }
+    let record = json!({
+        "scene": scene.path.display().to_string(),
+        "prompt": scene.prompt(),
+        "goal": pose_json(&goal),
+        "trajectories_total": trajectories.len(),
+        "steps_total": steps_total,
+        "outside_tolerance": outside,
+        "tau_com_px": tau,
+        "render_ms_per_step": if steps_total > 0 { render_s * 1e3 / steps_total as f64 } else { 0.0 },
+        "seconds": started.elapsed().as_secs_f64(),
+        "views_per_step": NUM_VIEWS,
+        "trajectories": trajectories,
+    });
+    write_atomic(&out.join(RECORD_FILE), serde_json::to_string_pretty(&record).expect("json").as_bytes())?;
+    Ok(record)
+}

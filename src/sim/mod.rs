@@ -1,0 +1,218 @@
+//! A closed-loop simulator (issue 13): collect demonstrations, train, and score rollouts with
+//! the paper's protocol, no robot needed.
+//!
+//! - [`scene`]: the scene file (JSON) and what it builds (room, target, distractors, cameras, goal);
+//! - [`render`]: the CPU rasterizer: four 640 x 480 views of a pose and the target's ground-truth mask;
+//! - [`expert`]: SPEC.md §3's expert and the paper's training and evaluation starts;
+//! - [`collect`]: `lastmeter sim collect`, the reference's dataset layout;
+//! - [`rollout`] (+ [`plot`]): `lastmeter sim rollout`, SPEC.md §4's metrics, a table, JSON and a top-down PNG.
+//!
+//! `src/main.rs` only delegates its `sim` subcommand to [`run`].
+
+pub mod collect;
+pub mod expert;
+pub mod plot;
+pub mod render;
+pub mod rollout;
+pub mod scene;
+
+use std::path::PathBuf;
+use std::time::Instant;
+
+use clap::{Args, Subcommand, ValueEnum};
+use serde_json::json;
+
+pub use scene::{Pose, Scene};
+
+use crate::error::{Error, Result};
+use crate::pipeline::{IouKind, PolicyConfig};
+
+/// `lastmeter sim ...`.
+#[derive(Subcommand, Debug)]
+pub enum SimCommand {
+    /// Drive the expert from the paper's 715 training starts and write the reference's dataset layout.
+    Collect {
+        /// Scene file (JSON; default: the bundled scene).
+        #[arg(long, default_value_os_t = scene::default_scene_path())]
+        scene: PathBuf,
+        /// Dataset directory to create (new or empty).
+        #[arg(long)]
+        out: PathBuf,
+        /// Only N of the 715 starts, spread evenly over radii, approach angles and headings.
+        #[arg(long)]
+        subset: Option<usize>,
+    },
+    /// Closed-loop episodes from the paper's 49 evaluation starts; metrics as a table, JSON and a PNG.
+    Rollout(RolloutArgs),
+    /// Render the four views (and the target mask) of one pose: PNGs and the render time.
+    Render {
+        /// Scene file.
+        #[arg(long, default_value_os_t = scene::default_scene_path())]
+        scene: PathBuf,
+        /// Pose x,y,yaw_deg in the world frame (default: the goal pose).
+        #[arg(long, value_delimiter = ',', value_name = "X,Y,YAW_DEG", allow_hyphen_values = true)]
+        pose: Option<Vec<f64>>,
+        /// Directory for 0..3.png and mask.png.
+        #[arg(long)]
+        out: PathBuf,
+        /// Renders to time (the median is reported).
+        #[arg(long, default_value_t = 1)]
+        repeat: usize,
+    },
+}
+
+/// Who drives a rollout.
+#[derive(Debug, Clone, Copy, ValueEnum)]
+pub enum DriverKind {
+    /// The learned policy (`--weights`).
+    Policy,
+    /// The expert (knows the pose): the success rate the demonstrations stand for.
+    Expert,
+}
+
+/// Where the policy's mask comes from.
+#[derive(Debug, Clone, Copy, ValueEnum)]
+pub enum PerceptionKind {
+    /// OWLv2 + SAM2.
+    Models,
+    /// The renderer's target mask (box = its tight box); DINOv2 and the decoder still run.
+    GroundTruth,
+}
+
+/// `lastmeter sim rollout`.
+#[derive(Args, Debug)]
+pub struct RolloutArgs {
+    /// Scene file.
+    #[arg(long, default_value_os_t = scene::default_scene_path())]
+    pub scene: PathBuf,
+    /// Weights directory (dinov2/, owlv2/, sam2/, decoder/); needed with --policy policy.
+    #[arg(long)]
+    pub weights: Option<PathBuf>,
+    /// Output directory: rollouts.json, table.txt, paths.png.
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Who drives.
+    #[arg(long, value_enum, default_value = "policy")]
+    pub policy: DriverKind,
+    /// Mask source of the policy.
+    #[arg(long, value_enum, default_value = "models")]
+    pub perception: PerceptionKind,
+    /// `eval` (the paper's 49), `train` (the 715), or `R:A:H;R:A:H;...` (metres, degrees, degrees).
+    #[arg(long, default_value = "eval", allow_hyphen_values = true)]
+    pub starts: String,
+    /// Step limit standing for the 100 s limit.
+    #[arg(long, default_value_t = rollout::DEFAULT_MAX_STEPS)]
+    pub max_steps: usize,
+    /// tau_CoM in panorama pixels (default: from --dataset's record, else computed from the 715 training trajectories).
+    #[arg(long)]
+    pub tau_com: Option<f64>,
+    /// A dataset written by `sim collect`, whose record gives tau_CoM.
+    #[arg(long)]
+    pub dataset: Option<PathBuf>,
+    /// Detection score threshold.
+    #[arg(long, default_value_t = 0.2)]
+    pub threshold: f32,
+    /// Turn the auxiliary stop off.
+    #[arg(long)]
+    pub no_aux_stop: bool,
+    /// Mask IoU in the auxiliary stop (the paper) instead of box IoU (the released code).
+    #[arg(long)]
+    pub mask_iou: bool,
+    /// Compute device: cpu or wgpu.
+    #[arg(long, default_value = "cpu")]
+    pub device: String,
+    /// CPU threads (default: all cores).
+    #[arg(long)]
+    pub threads: Option<usize>,
+    /// Arithmetic of the matmul-heavy layers.
+    #[arg(long, value_enum, default_value = "f32")]
+    pub precision: crate::runtime::Precision,
+}
+
+/// Runs a `sim` subcommand (prints its result).
+pub fn run(cmd: SimCommand) -> Result<()> {
+    match cmd {
+        SimCommand::Collect { scene, out, subset } => {
+            let record = collect::collect(&collect::CollectOptions { scene, out: out.clone(), subset })?;
+            let mut s = record.clone();
+            s.as_object_mut().expect("object").remove("trajectories");
+            s["out"] = json!(out.display().to_string());
+            println!("{s}");
+            Ok(())
+        }
+        SimCommand::Rollout(a) => {
+            a.precision.check()?;
+            crate::runtime::set_threads(a.threads)?;
+            let device = crate::device::parse(&a.device)?;
+            let driver = match a.policy {
+                DriverKind::Expert => rollout::Driver::Expert,
+                DriverKind::Policy => {
+                    let weights = a.weights.clone().ok_or_else(|| Error::Input("--policy policy needs --weights WEIGHTS (or use --policy expert)".into()))?;
+                    let mut config = PolicyConfig { threshold: a.threshold, ..PolicyConfig::default() };
+                    config.aux_stop.enabled = !a.no_aux_stop;
+                    if a.mask_iou {
+                        config.aux_stop.iou = IouKind::Mask;
+                    }
+                    let perception = match a.perception {
+                        PerceptionKind::Models => rollout::Perception::Models,
+                        PerceptionKind::GroundTruth => rollout::Perception::GroundTruth,
+                    };
+                    rollout::Driver::Policy { weights, perception, config }
+                }
+            };
+            let opts = rollout::RolloutOptions {
+                scene: a.scene,
+                out: a.out,
+                driver,
+                starts: rollout::parse_starts(&a.starts)?,
+                max_steps: a.max_steps,
+                tau_com: a.tau_com,
+                dataset: a.dataset,
+            };
+            let summary = rollout::rollout(&opts, &device)?;
+            eprintln!("{summary}");
+            Ok(())
+        }
+        SimCommand::Render { scene, pose, out, repeat } => {
+            let scene = Scene::load(&scene)?;
+            let pose = match pose.as_deref() {
+                None => scene.goal,
+                Some(&[x, y, yaw]) => Pose { x, y, yaw: yaw.to_radians() },
+                Some(v) => return Err(Error::Input(format!("--pose: {} values, expected 3 (x,y,yaw_deg)", v.len()))),
+            };
+            std::fs::create_dir_all(&out).map_err(|e| Error::io(&out, e))?;
+            let mut times = Vec::new();
+            let mut r = None;
+            for _ in 0..repeat.max(1) {
+                let t = Instant::now();
+                r = Some(render::render(&scene, &pose));
+                times.push(t.elapsed().as_secs_f64() * 1e3);
+            }
+            let r = r.expect("rendered once");
+            for (i, v) in r.views.iter().enumerate() {
+                let p = out.join(format!("{i}.png"));
+                v.image.save(&p).map_err(|e| Error::Input(format!("{}: cannot write PNG: {e}", p.display())))?;
+            }
+            let m = r.target_mask();
+            let img = image::GrayImage::from_fn(m.width() as u32, m.height() as u32, |x, y| image::Luma([if m.get(y as usize, x as usize) { 255 } else { 0 }]));
+            let p = out.join("mask.png");
+            img.save(&p).map_err(|e| Error::Input(format!("{}: cannot write PNG: {e}", p.display())))?;
+            times.sort_by(f64::total_cmp);
+            println!(
+                "{}",
+                json!({
+                    "pose": {"x": pose.x, "y": pose.y, "yaw_deg": pose.yaw.to_degrees()},
+                    "triangles": scene.triangles.len(),
+                    "mask_pixels": m.count(),
+                    "mask_box": m.tight_box().map(|b| [b.x1, b.y1, b.x2, b.y2]),
+                    "render_ms_median": times[times.len() / 2],
+                    "render_ms_min": times[0],
+                    "repeat": times.len(),
+                    "threads": rayon::current_num_threads(),
+                    "out": out.display().to_string(),
+                })
+            );
+            Ok(())
+        }
+    }
+}
