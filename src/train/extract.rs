@@ -15,6 +15,10 @@
 //! whose `actions.csv` and `steps.safetensors` exist and agree is complete and
 //! is skipped when the command runs again (resume).
 //!
+//! With `--masks given` each view set's mask comes from its `mask.png` (what `lastmeter sim
+//! collect` writes: the renderer's ground truth) instead of OWLv2 + SAM2
+//! (`Policy::set_goal_with_mask` / `step_with_mask`).
+//!
 //! Steps where nothing was detected: the reference keeps them, with a zero box
 //! and a zero embedding (its `OwlV2Sam2` returns an empty mask). Here such a
 //! step is an error by default (it usually means a wrong prompt or a bad
