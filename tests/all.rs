@@ -13,4 +13,5 @@ mod owlv2;
 mod robot;
 mod sam2;
 mod serve;
+mod sim;
 mod train;
