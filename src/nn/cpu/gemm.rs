@@ -434,6 +434,8 @@ pub(crate) mod avx2 {
         unsafe {
             for p in 0..kc {
                 let bp = b.add(p * NR);
+                // The B half-panel (64 KiB at KC 1024) streams from L2: fetch 8 steps ahead.
+                _mm_prefetch::<_MM_HINT_T0>(bp.add(8 * NR).cast());
                 let b0 = _mm256_load_ps(bp);
                 let b1 = _mm256_load_ps(bp.add(8));
                 let ap = a.add(p * MR);
