@@ -39,9 +39,7 @@ use crate::nn::cpu::math;
 /// for the models' kernels). Unlike those kernels it runs on any x86-64 (and
 /// elsewhere): the GEMM picks its own instruction set.
 pub fn serves(device: &burn::tensor::Device) -> bool {
-    static ON: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
-    let on = *ON.get_or_init(|| std::env::var("LASTMETER_CPU_KERNELS").map_or(true, |v| v != "0"));
-    on && matches!(device.as_dispatch(), burn::backend::DispatchDevice::Flex(_))
+    crate::nn::cpu::allowed() && matches!(device.as_dispatch(), burn::backend::DispatchDevice::Flex(_))
 }
 
 /// A matrix operand: its elements and the strides of its rows and columns.
@@ -140,7 +138,7 @@ fn map2(z: &[f32], out: &mut [f32], backward: bool) {
         return;
     }
     #[cfg(target_arch = "x86_64")]
-    if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
+    if crate::nn::cpu::avx2() {
         // SAFETY: the CPU has AVX2 and FMA (checked above).
         unsafe { map2_avx2(z, out, backward) };
         return;

@@ -22,6 +22,10 @@ use rayon::prelude::*;
 pub use super::buf::AlignedBuf;
 use super::math::{self, Act};
 
+/// How many reduction steps ahead the micro-kernels prefetch their panels
+/// (measured with AVX-512: 8 beats 4 and 16).
+const PF_DIST: usize = 8;
+
 /// Rows of a micro-tile.
 pub const MR: usize = 14;
 /// Columns of a micro-tile (two 16-lane vectors).
@@ -237,9 +241,6 @@ pub(crate) mod avx512 {
     use super::*;
     use std::arch::x86_64::*;
 
-    /// How many k steps ahead the B and A panels are prefetched (measured: 8 beats 4 and 16).
-    const PF_DIST: usize = 8;
-
     /// The AVX-512 micro-kernel: 14 x 32 accumulators (28 of the 32 zmm registers).
     ///
     /// # Safety
@@ -434,8 +435,8 @@ pub(crate) mod avx2 {
         unsafe {
             for p in 0..kc {
                 let bp = b.add(p * NR);
-                // The B half-panel (64 KiB at KC 1024) streams from L2: fetch 8 steps ahead.
-                _mm_prefetch::<_MM_HINT_T0>(bp.add(8 * NR).cast());
+                // The B half-panel (64 KiB at KC 1024) streams from L2: fetch it ahead.
+                _mm_prefetch::<_MM_HINT_T0>(bp.add(PF_DIST * NR).cast());
                 let b0 = _mm256_load_ps(bp);
                 let b1 = _mm256_load_ps(bp.add(8));
                 let ap = a.add(p * MR);

@@ -51,8 +51,14 @@ pub fn avx2() -> bool {
 /// AVX-512F or AVX2 + FMA (elsewhere burn's own kernels are faster than the
 /// portable micro-kernel), unless `LASTMETER_CPU_KERNELS=0` (to compare against burn).
 pub fn enabled() -> bool {
+    (avx512() || avx2()) && allowed()
+}
+
+/// Whether lastmeter's own CPU code may run at all: not when `LASTMETER_CPU_KERNELS=0`
+/// (read once), which puts burn's ops everywhere, the models' layers and training alike.
+pub fn allowed() -> bool {
     static ON: OnceLock<bool> = OnceLock::new();
-    *ON.get_or_init(|| (avx512() || avx2()) && std::env::var("LASTMETER_CPU_KERNELS").map_or(true, |v| v != "0"))
+    *ON.get_or_init(|| std::env::var("LASTMETER_CPU_KERNELS").map_or(true, |v| v != "0"))
 }
 
 /// Whether the kernels serve tensors on `device`: the flex backend without
