@@ -406,6 +406,13 @@ pub(crate) mod avx2 {
     #[target_feature(enable = "avx2,fma")]
     pub unsafe fn kernel(kc: usize, a: *const f32, b: *const f32, t: &TileOut) {
         const { assert!(MR == 14 && NR == 32) };
+        // SAFETY: forwarded.
+        match t.rows {
+            1 => return unsafe { thin::<1>(kc, a, b, t) },
+            2 => return unsafe { thin::<2>(kc, a, b, t) },
+            3 => return unsafe { thin::<3>(kc, a, b, t) },
+            _ => {}
+        }
         for half in 0..2 {
             if 16 * half >= t.cols {
                 break;
@@ -418,6 +425,40 @@ pub(crate) mod avx2 {
                 }
                 if t.rows > 10 {
                     group::<4>(kc, a.add(10), b.add(16 * half), t, 10, half);
+                }
+            }
+        }
+    }
+
+    /// A tile of at most 3 rows (a matrix-vector product, such as the score decoder's
+    /// batch of 1, or the last rows of a matrix): all 32 columns per reduction step, so
+    /// the B panel streams once, front to back, and no FMA is spent on padding rows.
+    ///
+    /// # Safety
+    /// As [`kernel`], with `t.rows == R`.
+    #[inline]
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn thin<const R: usize>(kc: usize, a: *const f32, b: *const f32, t: &TileOut) {
+        let mut acc = [[_mm256_setzero_ps(); 4]; R];
+        // SAFETY: p < kc: inside the panels.
+        unsafe {
+            for p in 0..kc {
+                let bp = b.add(p * NR);
+                _mm_prefetch::<_MM_HINT_T0>(bp.add(PF_DIST * NR).cast());
+                _mm_prefetch::<_MM_HINT_T0>(bp.add(PF_DIST * NR + 16).cast());
+                let ap = a.add(p * MR);
+                let av: [__m256; R] = std::array::from_fn(|i| _mm256_broadcast_ss(&*ap.add(i)));
+                for v in 0..4 {
+                    let bv = _mm256_load_ps(bp.add(8 * v));
+                    for (row, &x) in acc.iter_mut().zip(&av) {
+                        row[v] = _mm256_fmadd_ps(x, bv, row[v]);
+                    }
+                }
+            }
+            for (i, row) in acc.iter().enumerate() {
+                store::<1>(&[[row[0], row[1]]], t, i, 0);
+                if t.cols > 16 {
+                    store::<1>(&[[row[2], row[3]]], t, i, 16);
                 }
             }
         }
@@ -787,7 +828,7 @@ pub(crate) mod tests {
     #[test]
     fn odd_shapes_match_a_reference() {
         for kernel in kernels() {
-            for &(m, k, n) in &[(1, 1, 1), (1, 7, 3), (13, 5, 31), (14, 256, 32), (15, 257, 33), (29, 300, 65), (100, 64, 100), (3, 513, 2), (6, 9, 17), (11, 33, 24), (17, 2100, 45)] {
+            for &(m, k, n) in &[(1, 1, 1), (1, 7, 3), (13, 5, 31), (14, 256, 32), (15, 257, 33), (29, 300, 65), (100, 64, 100), (3, 513, 2), (6, 9, 17), (11, 33, 24), (17, 2100, 45), (2, 1030, 100), (16, 40, 50)] {
                 check(kernel, m, k, n, k, true);
                 check(kernel, m, k, n, k + 3, false);
             }
@@ -800,6 +841,7 @@ pub(crate) mod tests {
         for kernel in kernels() {
             check(kernel, 1161, 96, 80, 96, true);
             check(kernel, 5, 1024, 700, 1024, true);
+            check(kernel, 1, 2100, 1000, 2100, true);
             check(kernel, 1030, 520, 40, 520, false);
         }
     }
