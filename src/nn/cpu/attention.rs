@@ -253,6 +253,18 @@ fn pack_qt(q: &[f32], ld: usize, nt: usize, hd: usize, scale: f32, qt: &mut [f32
         }
         return;
     }
+    #[cfg(target_arch = "x86_64")]
+    if super::avx2() {
+        for g in 0..NR / 8 {
+            let rows = nt.saturating_sub(8 * g).min(8);
+            // SAFETY: the CPU has AVX2; `rows` query rows of hd values exist from row 8 g (checked
+            // above; none read when rows == 0, the pointer only formed); qt holds hd rows of NR.
+            unsafe {
+                super::gemm::avx2::transpose_rows(q.as_ptr().wrapping_add(8 * g * ld), ld, rows, hd, qt.as_mut_ptr().add(8 * g), NR, 8, scale, None)
+            };
+        }
+        return;
+    }
     for j in 0..NR {
         for d in 0..hd {
             qt[d * NR + j] = if j < nt { q[j * ld + d] * scale } else { 0.0 };
@@ -270,6 +282,18 @@ unsafe fn unpack_ot(ot: &[f32], hd: usize, nt: usize, inv: &[f32; NR], out: *mut
     if super::avx512() {
         // SAFETY: the CPU has AVX-512F; forwarded.
         unsafe { avx512::unpack_ot(ot, hd, nt, inv, out, ld) };
+        return;
+    }
+    #[cfg(target_arch = "x86_64")]
+    if super::avx2() {
+        // O^T's rows d0..d0 + 8 transposed: column j (output row j, times inv[j]) to out + j ld + d0.
+        for d0 in (0..hd).step_by(8) {
+            // SAFETY: the CPU has AVX2; ot holds >= hd rows of NR (nt <= NR columns read); out + j ld + d0
+            // has min(8, hd - d0) writable floats for every j < nt (forwarded).
+            unsafe {
+                super::gemm::avx2::transpose_rows(ot.as_ptr().add(d0 * NR), NR, 8.min(hd - d0), nt, out.add(d0), ld, 8.min(hd - d0), 1.0, Some(&inv[..]))
+            };
+        }
         return;
     }
     for j in 0..nt {

@@ -190,6 +190,17 @@ pub(crate) fn pack_a(a: &[f32], lda: usize, r0: usize, rows: usize, k0: usize, k
             unsafe { avx512::pack_panel(src.as_ptr(), lda, h, kc, dst.as_mut_ptr()) };
             continue;
         }
+        #[cfg(target_arch = "x86_64")]
+        if super::avx2() {
+            const { assert!(MR > 8 && MR <= 16) };
+            // SAFETY: the CPU has AVX2; rows 0..8 and 8..h of kc values from src (stride lda) exist
+            // (checked above; none read past h, so the second pointer is only formed); dst holds kc * MR.
+            unsafe {
+                avx2::transpose_rows(src.as_ptr(), lda, h.min(8), kc, dst.as_mut_ptr(), MR, 8, 1.0, None);
+                avx2::transpose_rows(src.as_ptr().wrapping_add(8 * lda), lda, h.saturating_sub(8), kc, dst.as_mut_ptr().add(8), MR, MR - 8, 1.0, None);
+            }
+            continue;
+        }
         for i in 0..h {
             for (kk, &v) in src[i * lda..][..kc].iter().enumerate() {
                 dst[kk * MR + i] = v;
@@ -427,6 +438,64 @@ pub(crate) mod avx2 {
                     group::<4>(kc, a.add(10), b.add(16 * half), t, 10, half);
                 }
             }
+        }
+    }
+
+    /// The 8 x 8 register transpose: lane `j` of row `i` goes to lane `i` of row `j`.
+    #[inline]
+    #[target_feature(enable = "avx2")]
+    pub fn transpose8(r: [__m256; 8]) -> [__m256; 8] {
+        let t: [__m256; 8] = std::array::from_fn(|i| {
+            let (a, b) = (r[i & !1], r[i | 1]);
+            if i % 2 == 0 { _mm256_unpacklo_ps(a, b) } else { _mm256_unpackhi_ps(a, b) }
+        });
+        // t[2g] = rows 2g, 2g+1 interleaved (lanes 0, 1, 4, 5 of each); t[2g + 1] the other lanes.
+        let u: [__m256; 8] = std::array::from_fn(|i| {
+            let (g, hi) = (i / 4, i % 2 == 1);
+            let (a, b) = if (i / 2) % 2 == 0 { (t[4 * g], t[4 * g + 2]) } else { (t[4 * g + 1], t[4 * g + 3]) };
+            if hi { _mm256_shuffle_ps::<0xEE>(a, b) } else { _mm256_shuffle_ps::<0x44>(a, b) }
+        });
+        // u[j] (j < 4) = column j of rows 0..4 | column j + 4 of rows 0..4; u[4 + j]: rows 4..8.
+        std::array::from_fn(|j| {
+            if j < 4 { _mm256_permute2f128_ps::<0x20>(u[j], u[4 + j]) } else { _mm256_permute2f128_ps::<0x31>(u[j - 4], u[j]) }
+        })
+    }
+
+    /// `h <= 8` rows of `kc` values (row stride `lda`), transposed: column `k` (the rows'
+    /// values at `k`, zero past `h`) times `scale` and `col_scale[k]` (when given) goes to
+    /// `dst + k * stride`, its first `width <= 8` lanes. The packing of A panels and of
+    /// attention's Q^T tiles, and the unpacking of its O^T tiles.
+    ///
+    /// # Safety
+    /// The CPU must have AVX2; `src` has `h` rows of `kc` readable values; `dst + k * stride`
+    /// has `width` writable floats for every `k < kc`; `col_scale` holds `kc` values.
+    #[allow(clippy::too_many_arguments)]
+    #[target_feature(enable = "avx2")]
+    pub unsafe fn transpose_rows(src: *const f32, lda: usize, h: usize, kc: usize, dst: *mut f32, stride: usize, width: usize, scale: f32, col_scale: Option<&[f32]>) {
+        let store_mask = vm::tail_mask(width);
+        let sv = _mm256_set1_ps(scale);
+        let mut k0 = 0;
+        while k0 < kc {
+            let w = 8.min(kc - k0);
+            let m = vm::tail_mask(w);
+            let mut r = [_mm256_setzero_ps(); 8];
+            for (i, row) in r.iter_mut().enumerate().take(h) {
+                // SAFETY: row i has kc values; the mask keeps the load inside them.
+                *row = unsafe { if w == 8 { _mm256_loadu_ps(src.add(i * lda + k0)) } else { _mm256_maskload_ps(src.add(i * lda + k0), m) } };
+            }
+            let c = transpose8(r);
+            for (j, col) in c.iter().enumerate().take(w) {
+                let mut v = if scale == 1.0 { *col } else { _mm256_mul_ps(*col, sv) };
+                if let Some(cs) = col_scale {
+                    v = _mm256_mul_ps(v, _mm256_set1_ps(cs[k0 + j]));
+                }
+                // SAFETY: step k0 + j < kc owns dst[(k0 + j) * stride..][..width].
+                unsafe {
+                    let d = dst.add((k0 + j) * stride);
+                    if width == 8 { _mm256_storeu_ps(d, v) } else { _mm256_maskstore_ps(d, store_mask, v) }
+                }
+            }
+            k0 += 8;
         }
     }
 
