@@ -122,6 +122,9 @@ def _real_pipeline():
     from fixtures.e2e import TorchPipeline, load_gz_tokenizer
 
     root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    # Seeded: the random detector's detections (how many boxes the post-processing and its
+    # pairwise box merging see) must be the same from run to run.
+    torch.manual_seed(0)
     dinov2 = Dinov2WithRegistersModel(Dinov2WithRegistersConfig(
         hidden_size=1024, num_hidden_layers=24, num_attention_heads=16, patch_size=14, image_size=518,
         num_register_tokens=4, layer_norm_eps=1e-6))
@@ -160,7 +163,7 @@ def _step_case(cached):
     times = _stage_timer(pipe)
     with torch.no_grad():
         goal_obs = pipe.observe(goal, prompt)
-        print(f"goal stages (ms): { {k: round(v, 1) for k, v in times.items()} }")
+        print(f"goal stages (ms): { {k: round(v, 1) for k, v in times.items()} }, {len(goal_obs['scores'])} detections")
         times.clear()
         res = pipe.step(goal_obs, pipe.observe(current, prompt))
         print(f"current stages (ms): { {k: round(v, 1) for k, v in times.items()} }, action {res['action']}")

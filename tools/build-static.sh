@@ -11,7 +11,8 @@
 # then the static one, so it is copied to target/static/ and the dynamic one is relinked.
 #
 # Default features (flex) only: the wgpu build stays dynamic (it dlopens the system's Vulkan
-# driver). --target cross-compiles (e.g. aarch64-unknown-linux-gnu, see the README).
+# driver). --target cross-compiles (e.g. aarch64-unknown-linux-gnu, see the README) into
+# target/static/TRIPLE/lastmeter.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 profile=release
@@ -31,8 +32,11 @@ case "$profile" in dev) out_dir="$out_dir/debug" ;; *) out_dir="$out_dir/$profil
 # Non-PIE: `ldd` then says "not a dynamic executable" (a static PIE is also fine to run).
 cargo rustc --profile "$profile" --bin lastmeter "${features[@]}" "${target[@]}" -- \
   -C target-feature=+crt-static -C relocation-model=static
-mkdir -p "${CARGO_TARGET_DIR:-target}/static"
-dest="${CARGO_TARGET_DIR:-target}/static/lastmeter"
+# A cross build goes beside the host's: target/static/TRIPLE/lastmeter.
+static_dir="${CARGO_TARGET_DIR:-target}/static"
+[ ${#target[@]} -eq 0 ] || static_dir="$static_dir/${target[1]}"
+mkdir -p "$static_dir"
+dest="$static_dir/lastmeter"
 cp "$out_dir/lastmeter" "$dest"
 # Put the ordinary (dynamic) binary back where cargo and the tests expect it.
 if [ "${RELINK_DYNAMIC:-1}" = 1 ]; then

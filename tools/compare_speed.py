@@ -42,6 +42,8 @@ LABELS = {
     "decoder": "score decoder, released size, B=1",
     "step": "warm control step (goal cached), 4 views",
 }
+# Millisecond cases get more timed runs than --runs (a median of 3 runs of 5 ms is noise).
+MIN_RUNS = {"owlv2_text": 20, "sam2_decoder": 20, "decoder": 100}
 
 
 def cpu_model():
@@ -71,7 +73,7 @@ def main():
     ap.add_argument("--python", default=sys.executable, help="the interpreter with torch + transformers")
     ap.add_argument("--case", action="append", choices=CASES, help="repeatable; default: all")
     ap.add_argument("--rounds", type=int, default=2)
-    ap.add_argument("--runs", type=int, default=3, help="timed iterations per process")
+    ap.add_argument("--runs", type=int, default=3, help="timed iterations per process (at least MIN_RUNS for the fast cases)")
     ap.add_argument("--warmup", type=int, default=1)
     ap.add_argument("--threads", type=int, default=os.cpu_count())
     ap.add_argument("--precision", default="f32", help="lastmeter's --precision (f32 is what PyTorch runs here)")
@@ -84,10 +86,11 @@ def main():
     torch_version = None
     for r in range(args.rounds):
         for c in cases:
-            t = run_json([args.python, "tools/bench_torch.py", c, "--json", "--runs", str(args.runs),
+            runs = max(args.runs, MIN_RUNS.get(c, 0))
+            t = run_json([args.python, "tools/bench_torch.py", c, "--json", "--runs", str(runs),
                           "--warmup", str(args.warmup), "--threads", str(args.threads)])
             torch_version = t["torch"]
-            lm = run_json([args.lastmeter, "bench", c.replace("_", "-"), "--runs", str(args.runs), "--warmup",
+            lm = run_json([args.lastmeter, "bench", c.replace("_", "-"), "--runs", str(runs), "--warmup",
                            str(args.warmup), "--threads", str(args.threads), "--precision", args.precision])
             results[c]["torch"] += t["runs_ms"]
             results[c]["lastmeter"] += lm["runs_ms"]
@@ -96,9 +99,12 @@ def main():
             print(f"round {r + 1}/{args.rounds} {c}: torch {t['median_ms']:.1f} ms, lastmeter {lm['median_ms']:.1f} ms",
                   file=sys.stderr, flush=True)
 
+    fast = ", ".join(f"{c} {n}" for c, n in MIN_RUNS.items() if c in cases and n > args.runs)
+    fast = f" (runs: {fast})" if fast else ""
     fmt = lambda ms: f"{ms / 1000:.2f} s" if ms >= 1000 else f"{ms:.1f} ms"
     print(f"\n{cpu_model()}, {args.threads} threads, {datetime.date.today()}, torch {torch_version}, "
-          f"lastmeter --precision {args.precision}; {args.rounds} rounds x {args.runs} runs per side, medians\n")
+          f"lastmeter --precision {args.precision}; {args.rounds} rounds x {args.warmup} warm-up + {args.runs} runs per side"
+          f"{fast}, medians\n")
     print("| case | PyTorch | lastmeter | ratio | PyTorch peak RSS | lastmeter peak RSS |")
     print("|---|---|---|---|---|---|")
     for c in cases:

@@ -18,7 +18,6 @@
 //! | `pred_obj_score_head.*` | 3-layer MLP `C -> C -> 1` |
 //! | `conv_s0.{weight,bias}`, `conv_s1.{weight,bias}` | `[C/8, C, 1, 1]`, `[C/4, C, 1, 1]` (applied by the image encoder) |
 
-use burn::tensor::activation::gelu;
 use burn::tensor::{Device, Tensor};
 
 use crate::checkpoint::{Weights, to_device};
@@ -205,8 +204,9 @@ impl MaskDecoder {
 
         let src = src.reshape([bn, h, w, c]);
         let up = self.upscale_conv1.forward(src) + Self::per_prompt(feat_s1.clone(), n);
-        let up = gelu(self.upscale_layer_norm.forward(up));
-        let up = gelu(self.upscale_conv2.forward(up) + Self::per_prompt(feat_s0.clone(), n));
+        // transformers' Sam2MaskDecoder hard-codes exact GELU here (one vectorised pass on the CPU path).
+        let up = Activation::Gelu.forward(self.upscale_layer_norm.forward(up));
+        let up = Activation::Gelu.forward(self.upscale_conv2.forward(up) + Self::per_prompt(feat_s0.clone(), n));
         let [_, uh, uw, c8] = up.dims();
 
         let hyper: Vec<Tensor<3>> = self

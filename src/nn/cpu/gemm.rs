@@ -24,6 +24,7 @@ use super::math::{self, Act};
 
 /// How many reduction steps ahead the micro-kernels prefetch their panels
 /// (measured with AVX-512: 8 beats 4 and 16).
+#[cfg(target_arch = "x86_64")]
 const PF_DIST: usize = 8;
 
 /// Rows of a micro-tile.
@@ -645,6 +646,7 @@ impl Kernel {
 
     /// Every kernel this CPU runs (the tests compare them).
     pub fn available() -> Vec<Kernel> {
+        #[cfg_attr(not(target_arch = "x86_64"), allow(unused_mut))]
         let mut k = vec![Kernel::Portable];
         #[cfg(target_arch = "x86_64")]
         {
