@@ -4,7 +4,7 @@
 
 use crate::common;
 
-use std::path::Path;
+use std::path::{Path, PathBuf};
 
 use lastmeter::pipeline::views::{PANORAMA_WIDTH, VIEW_HEIGHT, VIEW_WIDTH};
 use lastmeter::sim::expert::{self, expert_action};
@@ -206,10 +206,7 @@ fn collect_writes_the_reference_layout() {
     assert!(samples > 8);
 
     // extract (ground-truth masks) reads it, and the sample list is SingleStepDataset's count.
-    let weights = common::fixture_root("e2e").join("weights");
-    let emb_dir = tmp.path().join("emb");
-    let (ok, _, err) = lastmeter(&["extract", s(&data), "--weights", s(&weights), "--out", s(&emb_dir), "--masks", "given"]);
-    assert!(ok, "{err}");
+    let emb_dir = extract_given(&data, tmp.path());
     let ds = EmbDir::open(&emb_dir).unwrap();
     assert_eq!(emb::samples(std::slice::from_ref(&ds)).len(), samples);
     // The goal's box is the ground-truth mask's tight box.
@@ -218,6 +215,15 @@ fn collect_writes_the_reference_layout() {
     // And a non-empty output directory is refused.
     let (ok, _, err) = lastmeter(&["sim", "collect", "--out", s(&data), "--subset", "1"]);
     assert!(!ok && err.contains("not empty"), "{err}");
+}
+
+/// `lastmeter extract DATA --masks given` with the e2e test models into `dir/emb`.
+fn extract_given(data: &Path, dir: &Path) -> PathBuf {
+    let weights = common::fixture_root("e2e").join("weights");
+    let emb_dir = dir.join("emb");
+    let (ok, _, err) = lastmeter(&["extract", s(data), "--weights", s(&weights), "--out", s(&emb_dir), "--masks", "given"]);
+    assert!(ok, "extract: {err}");
+    emb_dir
 }
 
 #[test]
@@ -255,9 +261,7 @@ fn closed_loop_collect_extract_train_rollout() {
     let (ok, _, err) = lastmeter(&["sim", "collect", "--out", s(&data), "--subset", "3"]);
     assert!(ok, "collect: {err}");
     let weights = common::fixture_root("e2e").join("weights");
-    let emb_dir = tmp.path().join("emb");
-    let (ok, _, err) = lastmeter(&["extract", s(&data), "--weights", s(&weights), "--out", s(&emb_dir), "--masks", "given"]);
-    assert!(ok, "extract: {err}");
+    let emb_dir = extract_given(&data, tmp.path());
     let run = tmp.path().join("run");
     let (ok, _, err) = lastmeter(&[
         "train", s(&emb_dir), "--val", s(&emb_dir), "--out", s(&run), "--epochs", "5", "--lr", "1e-3", "--batch-size", "8", "--val-every", "5",
