@@ -6,7 +6,7 @@
 
 use std::time::Instant;
 
-use burn::tensor::{Device, Distribution, Tensor, TensorData};
+use burn::tensor::{Device, Distribution, Tensor};
 
 use crate::error::Result;
 use crate::models::decoder::{DecoderConfig, ScoreDecoder};
@@ -52,8 +52,14 @@ impl Case {
     }
 }
 
-/// One iteration of a case; it reads its outputs back to the host, so the work is done when it returns.
-pub type Run = Box<dyn FnMut() -> Result<()>>;
+/// One iteration of a case; it reads its outputs back to the host, so the work is done when it
+/// returns, and says whether they were all finite (an f16 overflow shows there, not as a speed-up).
+pub type Run = Box<dyn FnMut() -> Result<bool>>;
+
+/// Whether every value read back is finite.
+fn finite<const D: usize>(t: Tensor<D>) -> bool {
+    crate::checkpoint::to_host(t).ok().and_then(|h| h.to_f32()).is_some_and(|v| v.iter().all(|x| x.is_finite()))
+}
 
 /// `"a photo of a chair"` as CLIP tokenises it, padded to 16 (what the PyTorch side feeds).
 pub fn chair_prompt() -> TextInput {
@@ -77,25 +83,20 @@ pub fn prepare(case: Case, device: &Device) -> Result<Run> {
             let model = Dinov2Model::random(Dinov2Config::vit_large_reg4(), 0, device)?;
             let x = Tensor::<4>::random([1, 3, 476, 476], Distribution::Normal(0.0, 1.0), device);
             Box::new(move || {
-                model.forward(x.clone())?.last_hidden_state.into_data();
-                Ok(())
+                Ok(finite(model.forward(x.clone())?.last_hidden_state))
             })
         }
         Case::Owlv2 | Case::Owlv2Text => {
             let model = Owlv2ForObjectDetection::random(Owlv2Config::base_patch16(), 0, device)?;
             let text = chair_prompt();
             if case == Case::Owlv2Text {
-                return Ok(Box::new(move || {
-                    model.encode_text(&text)?.embeds.into_data();
-                    Ok(())
-                }));
+                return Ok(Box::new(move || Ok(finite(model.encode_text(&text)?.embeds))));
             }
             let queries = model.encode_text(&text)?;
             let x = Tensor::<4>::random([1, 3, 960, 960], Distribution::Normal(0.0, 1.0), device);
             Box::new(move || {
                 let out = model.detect(x.clone(), &queries)?;
-                (out.logits.into_data(), out.pred_boxes.into_data(), out.objectness_logits.into_data());
-                Ok(())
+                Ok([finite(out.logits), finite(out.pred_boxes), finite(out.objectness_logits)].iter().all(|&f| f))
             })
         }
         Case::Sam2Image | Case::Sam2Decoder => {
@@ -104,37 +105,31 @@ pub fn prepare(case: Case, device: &Device) -> Result<Run> {
             if case == Case::Sam2Image {
                 return Ok(Box::new(move || {
                     let emb = model.image_embeddings(x.clone())?;
-                    (emb.image.into_data(), emb.feat_s0.into_data(), emb.feat_s1.into_data());
-                    Ok(())
+                    Ok([finite(emb.image), finite(emb.feat_s0), finite(emb.feat_s1)].iter().all(|&f| f))
                 }));
             }
             let emb = model.image_embeddings(x)?;
             let boxes = [212.0f32, 310.5, 640.0, 902.0];
             Box::new(move || {
                 let pred = model.predict(&emb, &boxes, 1)?;
-                (pred.pred_masks.into_data(), pred.iou_scores.into_data());
-                Ok(())
+                Ok(finite(pred.pred_masks) && finite(pred.iou_scores))
             })
         }
         Case::Decoder => {
             let model = ScoreDecoder::random(DecoderConfig::released(), 0, device)?;
             let emb = || Tensor::<4>::random([1, 1024, 16, 16], Distribution::Normal(0.0, 1.0), &d);
             let (cur_e, goal_e) = (emb(), emb());
-            let boxes = |b: [f32; 4]| Tensor::<2>::from_data(TensorData::new(b.to_vec(), [1, 4]), &d);
+            let boxes = |b: [f32; 4]| crate::models::decoder::boxes_to_device(b.to_vec(), 1, &d);
             let (cur_b, goal_b) = (boxes([612.0, 233.0, 801.0, 455.0]), boxes([580.0, 201.0, 790.0, 470.0]));
             Box::new(move || {
-                model.forward(cur_b.clone(), cur_e.clone(), goal_b.clone(), goal_e.clone())?.logits.into_data();
-                Ok(())
+                Ok(finite(model.forward(cur_b.clone(), cur_e.clone(), goal_b.clone(), goal_e.clone())?.logits))
             })
         }
         Case::Step => {
             let mut policy = Policy::new(Models::random_real(0, device)?, PolicyConfig::default());
             policy.set_goal(&bundled_views("goal")?, "chair")?;
             let current = bundled_views("moved")?;
-            Box::new(move || {
-                policy.step(&current)?;
-                Ok(())
-            })
+            Box::new(move || Ok(policy.step(&current)?.logits.iter().flatten().all(|x| x.is_finite())))
         }
     })
 }
@@ -146,8 +141,15 @@ pub struct Report {
     pub case: Case,
     /// Wall time of each timed run, ms.
     pub runs_ms: Vec<f64>,
+    /// Building the models and inputs (random weights to the device), ms.
+    pub prepare_ms: f64,
+    /// Wall time of each untimed warm-up run, ms (on a GPU the first holds shader
+    /// compilation and, in a `gpu` build, autotune).
+    pub warmup_ms: Vec<f64>,
     /// Peak resident set of the process so far (`VmHWM`), bytes.
     pub peak_rss: Option<u64>,
+    /// Whether every run's outputs were finite.
+    pub finite: bool,
 }
 
 impl Report {
@@ -174,25 +176,34 @@ impl Report {
             "median_ms": self.median_ms(),
             "min_ms": min,
             "runs_ms": self.runs_ms,
+            "prepare_ms": self.prepare_ms,
+            "warmup_ms": self.warmup_ms,
             "peak_rss_mb": self.peak_rss.map(|b| b as f64 / (1024.0 * 1024.0)),
             "threads": rayon::current_num_threads(),
+            "finite": self.finite,
         })
     }
 }
 
 /// Prepares `case`, runs it `warmup` times untimed and `runs` times timed.
 pub fn run(case: Case, device: &Device, runs: usize, warmup: usize) -> Result<Report> {
+    let t = Instant::now();
     let mut f = prepare(case, device)?;
+    let prepare_ms = t.elapsed().as_secs_f64() * 1e3;
+    let mut finite = true;
+    let mut warmup_ms = Vec::with_capacity(warmup);
     for _ in 0..warmup {
-        f()?;
+        let t = Instant::now();
+        finite &= f()?;
+        warmup_ms.push(t.elapsed().as_secs_f64() * 1e3);
     }
     let mut runs_ms = Vec::with_capacity(runs);
     for _ in 0..runs {
         let t = Instant::now();
-        f()?;
+        finite &= f()?;
         runs_ms.push(t.elapsed().as_secs_f64() * 1e3);
     }
-    Ok(Report { case, runs_ms, peak_rss: peak_rss() })
+    Ok(Report { case, runs_ms, prepare_ms, warmup_ms, peak_rss: peak_rss(), finite })
 }
 
 /// The process's peak resident set size (`VmHWM` of `/proc/self/status`), where Linux tells it.

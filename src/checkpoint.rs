@@ -13,7 +13,7 @@
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
-use burn::tensor::{Device, Int, Tensor, TensorData};
+use burn::tensor::{DType, Device, Int, Tensor, TensorCreationOptions, TensorData};
 use safetensors::Dtype;
 use safetensors::tensor::Metadata;
 use serde::de::DeserializeOwned;
@@ -285,12 +285,28 @@ fn read_at(file: &std::fs::File, buf: &mut [u8], offset: u64) -> std::io::Result
 pub struct Weights {
     file: TensorFile,
     device: Device,
+    /// The float dtype of the tensors made from it; `None`: the device's default.
+    dtype: Option<DType>,
 }
 
 impl Weights {
     /// Weights from a tensor file, to be placed on `device`.
     pub fn new(file: TensorFile, device: &Device) -> Self {
-        Weights { file, device: device.clone() }
+        Weights { file, device: device.clone(), dtype: None }
+    }
+
+    /// From here on, float tensors in `dtype` whatever the device's default (`None`: the
+    /// default again). The score decoder loads in f32 under `--precision f16`.
+    pub fn set_dtype(&mut self, dtype: Option<DType>) {
+        self.dtype = dtype;
+    }
+
+    /// Where and how its float tensors are made: the device, and the dtype if one is set.
+    pub fn options(&self) -> TensorCreationOptions {
+        match self.dtype {
+            Some(dtype) => (&self.device, dtype).into(),
+            None => (&self.device).into(),
+        }
     }
 
     /// The device the tensors go to.
@@ -306,14 +322,21 @@ impl Weights {
     /// Takes `key` with exactly `shape` as an f32 tensor on the device.
     pub fn tensor<const D: usize>(&mut self, key: &str, shape: [usize; D]) -> Result<Tensor<D>> {
         let data = self.file.take_f32(key, &shape)?;
-        Ok(Tensor::from_data(TensorData::new(data, shape), &self.device))
+        Ok(Tensor::from_data(TensorData::new(data, shape), self.options()))
+    }
+
+    /// Like [`Weights::tensor`] but always f32, whatever the device's default float dtype
+    /// (the weights of the ops `nn::half` keeps in f32).
+    pub fn tensor_f32<const D: usize>(&mut self, key: &str, shape: [usize; D]) -> Result<Tensor<D>> {
+        let data = self.file.take_f32(key, &shape)?;
+        Ok(Tensor::from_data(TensorData::new(data, shape), (&self.device, DType::F32)))
     }
 
     /// Like [`Weights::tensor`] but reshaped: for tensors stored with extra unit
     /// dimensions (e.g. `cls_token` as `[1, 1, D]`).
     pub fn tensor_as<const D: usize>(&mut self, key: &str, stored: &[usize], shape: [usize; D]) -> Result<Tensor<D>> {
         let data = self.file.take_f32(key, stored)?;
-        Ok(Tensor::from_data(TensorData::new(data, shape), &self.device))
+        Ok(Tensor::from_data(TensorData::new(data, shape), self.options()))
     }
 
     /// Takes `key` with exactly `shape` as host f32 data (for weights that are
@@ -366,9 +389,10 @@ impl Checkpoint {
     }
 }
 
-/// Host data to a device tensor of the given shape.
-pub fn to_device<const D: usize>(data: Vec<f32>, shape: [usize; D], device: &Device) -> Tensor<D> {
-    Tensor::from_data(TensorData::new(data, shape), device)
+/// Host data to a device tensor of the given shape: `&device` (its default float dtype), or
+/// `(&device, dtype)`.
+pub fn to_device<const D: usize>(data: Vec<f32>, shape: [usize; D], options: impl Into<TensorCreationOptions>) -> Tensor<D> {
+    Tensor::from_data(TensorData::new(data, shape), options)
 }
 
 /// Host i64 data to a device int tensor of the given shape.
@@ -376,10 +400,11 @@ pub fn to_device_int<const D: usize>(data: Vec<i64>, shape: [usize; D], device: 
     Tensor::from_data(TensorData::new(data, shape), device)
 }
 
-/// A device tensor back to host f32 data.
+/// A device tensor back to host f32 data (widened from f16 under `--precision f16`).
 pub fn to_host<const D: usize>(t: Tensor<D>) -> Result<HostTensor> {
     let shape = t.dims().to_vec();
     let data = t.try_into_data().map_err(|e| Error::Backend(format!("{e:?}")))?;
+    let data = if data.dtype() == DType::F32 { data } else { data.convert::<f32>() };
     let data = data.try_into_vec::<f32>().map_err(|e| Error::Backend(format!("{e:?}")))?;
     Ok(HostTensor::f32(shape, data))
 }

@@ -83,3 +83,51 @@ pub fn finish_inputs(file: TensorFile, accepted: &[&str]) -> Result<()> {
         accepted.iter().map(|k| format!("`{k}`")).collect::<Vec<_>>().join(", ")
     )))
 }
+
+/// INTERFACES.md's error of `got` against `expected`: max |got - expected| / max(1, max |expected|),
+/// infinite where `got` holds a NaN or an infinity. Entries that say "never" (OWLv2's padded
+/// queries: `f32::MIN` from transformers, `-inf` under `--precision f16`) must say it on both
+/// sides and stay out of the scale, which they would otherwise make meaningless.
+pub fn rel_err(got: &[f32], expected: &[f32]) -> f32 {
+    let never = |x: f32| x == f32::MIN || x == f32::NEG_INFINITY;
+    let scale = expected.iter().filter(|x| !never(**x)).fold(1.0f32, |m, x| m.max(x.abs()));
+    let diff = got.iter().zip(expected).fold(0.0f32, |m, (&g, &e)| match (never(g), never(e)) {
+        (true, true) => m,
+        (false, false) if g.is_finite() => m.max((g - e).abs()),
+        _ => f32::INFINITY,
+    });
+    diff / scale
+}
+
+/// `lastmeter compare`: [`rel_err`] of each tensor of `expected` against the same name in
+/// `got` (both safetensors files, e.g. an `infer` output and a PyTorch fixture), by name.
+/// Errors on a tensor missing from `got`, a shape mismatch or a non-float tensor.
+pub fn compare(got: &Path, expected: &Path) -> Result<Vec<(String, f32)>> {
+    let mut g = TensorFile::open(got)?;
+    let mut e = TensorFile::open(expected)?;
+    let mut out = Vec::new();
+    for key in e.remaining() {
+        let et = e.take(&key, &[])?;
+        let gt = g.take(&key, &et.shape)?;
+        let (Some(gv), Some(ev)) = (gt.to_f32(), et.to_f32()) else {
+            return Err(Error::Input(format!("{key}: compare takes float tensors, found {} and {}", gt.data.dtype_name(), et.data.dtype_name())));
+        };
+        out.push((key, rel_err(&gv, &ev)));
+    }
+    Ok(out)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::rel_err;
+
+    #[test]
+    fn rel_err_scales_by_the_largest_expected_value_but_never_by_a_padded_logit() {
+        assert_eq!(rel_err(&[1.0, 2.5], &[1.0, 2.0]), 0.25);
+        assert_eq!(rel_err(&[0.5], &[0.25]), 0.25, "scale at least 1");
+        // f32::MIN (transformers) and -inf (f16) both mean a padded query: equal, out of the scale.
+        assert_eq!(rel_err(&[f32::NEG_INFINITY, 2.5], &[f32::MIN, 2.0]), 0.25);
+        assert_eq!(rel_err(&[0.0, 2.0], &[f32::MIN, 2.0]), f32::INFINITY);
+        assert_eq!(rel_err(&[f32::NAN], &[1.0]), f32::INFINITY);
+    }
+}

@@ -40,7 +40,7 @@ enum Iou {
 /// Options every compute command takes (INTERFACES.md).
 #[derive(Args)]
 struct ComputeArgs {
-    /// Compute device: cpu or wgpu (also flex, ndarray).
+    /// Compute device: cpu, or a GPU: wgpu, vulkan, cuda (those this build has; also flex, ndarray).
     #[arg(long, default_value = "cpu")]
     device: String,
     /// CPU threads for every CPU op (default: all cores).
@@ -56,7 +56,9 @@ impl ComputeArgs {
     fn init(&self) -> lastmeter::Result<burn::tensor::Device> {
         self.precision.check()?;
         lastmeter::runtime::set_threads(self.threads)?;
-        lastmeter::device::parse(&self.device)
+        let device = lastmeter::device::parse(&self.device)?;
+        self.precision.apply(&device, &self.device)?;
+        Ok(device)
     }
 }
 
@@ -133,7 +135,7 @@ enum Command {
         /// The previous step's box x1,y1,x2,y2 (used with --choose previous).
         #[arg(long, value_delimiter = ',', value_name = "X1,Y1,X2,Y2")]
         previous_box: Option<Vec<f32>>,
-        /// Write goal.png and current.png (masked panoramas with boxes) here.
+        /// Write goal.png and current.png (masked panoramas with boxes) and their masks here.
         #[arg(long)]
         debug_dir: Option<PathBuf>,
         #[command(flatten)]
@@ -147,13 +149,27 @@ enum Command {
         #[command(flatten)]
         policy: PolicyArgs,
     },
+    /// Each tensor of EXPECTED against the same name in GOT (safetensors files): the relative error
+    /// max |got - expected| / max(1, max |expected|), one JSON line; fails past `--tol`.
+    Compare {
+        /// What was computed (e.g. an `infer` output).
+        got: PathBuf,
+        /// The reference (e.g. a PyTorch fixture's expected.safetensors).
+        expected: PathBuf,
+        /// The bar: exit 1 when any tensor's error is above it.
+        #[arg(long)]
+        tol: Option<f32>,
+    },
+    /// The compute devices of this build, one JSON line each; for a GPU device the adapters
+    /// found (name, graphics API, type, driver), the one selected and whether it runs f16.
+    Devices,
     /// Time one model (real size, seeded random weights) or the warm step: N runs of one loaded
     /// model, one JSON line (median, min, every run, peak RSS). `tools/compare_speed.py` runs it
     /// beside the same work in PyTorch.
     Bench {
-        /// What to time.
-        #[arg(value_enum)]
-        case: lastmeter::bench::Case,
+        /// What to time: one case or several, run one after the other in this process (one JSON line each).
+        #[arg(value_enum, required = true, num_args = 1..)]
+        case: Vec<lastmeter::bench::Case>,
         /// Timed runs.
         #[arg(long, default_value_t = 5)]
         runs: usize,
@@ -254,6 +270,10 @@ fn run(cli: Cli) -> lastmeter::Result<()> {
     match cli.command {
         Command::Extract { args, compute } => lastmeter::train::cli::extract(&args, &compute.init()?),
         Command::Train { args, compute } => {
+            if compute.precision != Precision::F32 {
+                // Half-precision training would need loss scaling and f32 master weights.
+                return Err(lastmeter::Error::Input("train: --precision f32 only (the decoder trains in f32)".into()));
+            }
             if lastmeter::train::cli::train(&args, &compute.init()?)? {
                 Ok(())
             } else {
@@ -263,6 +283,30 @@ fn run(cli: Cli) -> lastmeter::Result<()> {
         }
         Command::Sim { command } => lastmeter::sim::run(command),
         Command::Validate { args, compute } => lastmeter::train::cli::validate(&args, &compute.init()?),
+        Command::Compare { got, expected, tol } => {
+            let errs = lastmeter::infer::compare(&got, &expected)?;
+            let worst = errs.iter().map(|(_, e)| *e).fold(0.0f32, f32::max);
+            let mut json = serde_json::json!({ "got": got.display().to_string(), "expected": expected.display().to_string() });
+            for (key, err) in &errs {
+                json["rel_err"][key] = (*err as f64).into();
+            }
+            json["max_rel_err"] = (worst as f64).into();
+            if let Some(tol) = tol {
+                json["tol"] = (tol as f64).into();
+                json["pass"] = (worst <= tol).into();
+            }
+            println!("{json}");
+            match tol {
+                Some(tol) if !(worst <= tol) => Err(lastmeter::Error::Input(format!("{}: max relative error {worst:e} > {tol:e}", got.display()))),
+                _ => Ok(()),
+            }
+        }
+        Command::Devices => {
+            for line in lastmeter::device::report() {
+                println!("{line}");
+            }
+            Ok(())
+        }
         Command::Infer { model, checkpoint, inputs, output, compute } => {
             let device = compute.init()?;
             let outputs = lastmeter::infer::run(model, &checkpoint, &inputs, &output, &device)?;
@@ -294,8 +338,21 @@ fn run(cli: Cli) -> lastmeter::Result<()> {
         }
         Command::Bench { case, runs, warmup, compute } => {
             let device = compute.init()?;
-            let report = lastmeter::bench::run(case, &device, runs, warmup)?;
-            println!("{}", report.to_json());
+            for case in case {
+                let report = lastmeter::bench::run(case, &device, runs, warmup)?;
+                let mut json = report.to_json();
+                json["device"] = compute.device.clone().into();
+                json["precision"] = format!("{:?}", compute.precision).to_lowercase().into();
+                if lastmeter::device::is_gpu(&device) {
+                    json["adapter"] = lastmeter::device::describe(&device).into();
+                    if let Some(m) = device.memory_pool_usage() {
+                        // What the device's allocator holds after the runs (in use, reserved).
+                        json["gpu_in_use_mb"] = (m.bytes_in_use as f64 / 1048576.0).into();
+                        json["gpu_reserved_mb"] = (m.bytes_reserved as f64 / 1048576.0).into();
+                    }
+                }
+                println!("{json}");
+            }
             Ok(())
         }
         Command::Demo { weights, goal, current, prompt, seed, debug_dir, policy } => {

@@ -1,25 +1,57 @@
 //! Process-wide compute settings every compute command takes (INTERFACES.md:
 //! `--device`, `--threads`, `--precision`).
 
+use burn::tensor::{Device, FloatDType};
+
 use crate::error::{Error, Result};
 
-/// Arithmetic of the matmul-heavy layers.
+/// Arithmetic of the models.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, clap::ValueEnum)]
 pub enum Precision {
     /// f32 everywhere: the exact path, matched against PyTorch.
     #[default]
     F32,
-    /// bf16 operands with f32 accumulation (not available yet).
+    /// bf16 operands with f32 accumulation on the CPU (not available yet).
     Bf16,
+    /// f16 weights and activations on a GPU device (wgpu, vulkan, cuda) whose adapter has
+    /// f16 shaders; LayerNorm, L2 norms and mask areas stay f32 (`nn::half`), as under
+    /// PyTorch's `autocast`. Halves weight memory and bandwidth; decisions are checked
+    /// against f32 on the end-to-end cases (tests/half.rs).
+    F16,
 }
 
 impl Precision {
-    /// Errors when this build cannot honour the precision (an option is never silently ignored).
+    /// Errors when this build cannot honour the precision on any device (an option is never
+    /// silently ignored); [`Precision::apply`] checks it against the device.
     pub fn check(self) -> Result<()> {
         match self {
-            Precision::F32 => Ok(()),
-            Precision::Bf16 => Err(Error::Input("--precision bf16 is not implemented yet; use f32".into())),
+            Precision::F32 | Precision::F16 => Ok(()),
+            Precision::Bf16 => Err(Error::Input("--precision bf16 is not implemented yet; use f32 (or f16 on a GPU device)".into())),
         }
+    }
+
+    /// Makes `device` create its float tensors in this precision. Call before anything is
+    /// loaded onto it: burn fixes a device's dtypes at its first tensor, once per process.
+    pub fn apply(self, device: &Device, name: &str) -> Result<()> {
+        self.check()?;
+        if self != Precision::F16 {
+            return Ok(());
+        }
+        if !crate::device::is_gpu(device) {
+            return Err(Error::Input(format!(
+                "--precision f16 runs on GPU devices (this build: {}); --device {name} is a CPU device, use f32 there",
+                crate::device::gpu_names().join(", ")
+            )));
+        }
+        if !device.supports_dtype(FloatDType::F16) {
+            return Err(Error::Backend(format!(
+                "--precision f16: the adapter of --device {name} ({}) has no f16 shaders (wgpu's SHADER_F16); use --precision f32",
+                crate::device::describe(device)
+            )));
+        }
+        device.clone().configure(FloatDType::F16).map_err(|e| {
+            Error::Backend(format!("--precision f16 on --device {name}: {e:?} (its dtypes were fixed by an earlier tensor in this process)"))
+        })
     }
 }
 

@@ -7,6 +7,7 @@ mod cli;
 mod decoder;
 mod dinov2;
 mod e2e;
+mod half;
 mod interpolate;
 mod object_embedding;
 mod owlv2;

@@ -79,9 +79,9 @@ fn logits_close(what: &str, got: &Value, expected: &Value) {
     eprintln!("{what}: logits max abs diff {worst:.2e}");
 }
 
-fn run_step_cli(case: &Value, weights: &Path) -> Value {
+fn run_step_cli(case: &Value, weights: &Path, extra: &[&std::ffi::OsStr]) -> Value {
     let mut cmd = std::process::Command::new(env!("CARGO_BIN_EXE_lastmeter"));
-    cmd.arg("step").arg("--weights").arg(weights);
+    cmd.arg("step").arg("--weights").arg(weights).args(extra);
     cmd.arg("--goal").arg(root().join(case["goal"].as_str().unwrap()));
     cmd.arg("--current").arg(root().join(case["current"].as_str().unwrap()));
     cmd.args(["--prompt", case["prompt"].as_str().unwrap()]);
@@ -122,7 +122,7 @@ fn step_cli_matches_pytorch() {
     for c in &all {
         let tmp = common::tempdir();
         let name = c["name"].as_str().unwrap();
-        let got = run_step_cli(c, &weights_for(c, tmp.path()));
+        let got = run_step_cli(c, &weights_for(c, tmp.path()), &[]);
         check_step_json(name, &got, c);
         for field in ["timings_ms", "iou", "com_dx"] {
             assert!(got.get(field).is_some(), "{name}: step JSON lacks {field}");
@@ -318,4 +318,49 @@ fn step_on_wgpu_matches_pytorch() {
     let worst = flat(&got["logits"]).iter().zip(flat(&c["logits"])).fold(0.0f32, |m, (a, b)| m.max((a - b).abs()));
     eprintln!("wgpu: logits max abs diff {worst:.2e}");
     assert!(worst <= 1e-2, "wgpu: logits {} vs {}: {worst:e}", got["logits"], c["logits"]);
+}
+
+/// Intersection over union of two masks (1.0 when both are empty).
+fn iou(a: &[bool], b: &[bool]) -> f64 {
+    let inter = a.iter().zip(b).filter(|(x, y)| **x && **y).count();
+    let union = a.iter().zip(b).filter(|(x, y)| **x || **y).count();
+    if union == 0 { 1.0 } else { inter as f64 / union as f64 }
+}
+
+/// `--precision f16` on wgpu (issue 14) keeps PyTorch f32's decisions on every case: the same
+/// action, classes, aux stop and stop, boxes within 2 px, masks with IoU >= 0.98. Its own
+/// process per case (burn fixes a device's dtypes once per process).
+#[cfg(feature = "wgpu")]
+#[test]
+fn step_f16_on_wgpu_keeps_the_decisions() {
+    if !crate::half::wgpu_f16() {
+        return;
+    }
+    for c in cases() {
+        let tmp = common::tempdir();
+        let name = c["name"].as_str().unwrap();
+        let debug = tmp.path().join("debug");
+        let extra = ["--device", "wgpu", "--precision", "f16", "--debug-dir"].map(std::ffi::OsStr::new);
+        let mut extra = extra.to_vec();
+        extra.push(debug.as_os_str());
+        let got = run_step_cli(&c, &weights_for(&c, tmp.path()), &extra);
+        for key in ["action", "classes", "aux_stop", "stop"] {
+            assert_eq!(got[key], c[key], "f16 {name}: {key}: got {} expected {}", got[key], c[key]);
+        }
+        for (what, key, exp) in [("box", "box", &c["current_obs"]), ("goal box", "goal_box", &c["goal_obs"])] {
+            let (g, e) = (f32s(&got[key]), f32s(&exp["box"]));
+            let worst = g.iter().zip(&e).fold(0.0f32, |m, (a, b)| m.max((a - b).abs()));
+            eprintln!("f16 {name}: {what} {worst} px from PyTorch's");
+            assert!(worst <= 2.0, "f16 {name}: {what} {} vs {} (more than 2 px apart)", got[key], exp["box"]);
+        }
+        for (which, exp) in [("current", &c["current_obs"]), ("goal", &c["goal_obs"])] {
+            let got_mask = read_mask(&debug.join(format!("{which}_mask.png")));
+            let m = iou(&got_mask, &read_mask(&root().join(exp["mask"].as_str().unwrap())));
+            eprintln!("f16 {name}: {which} mask IoU {m:.5} with PyTorch's");
+            assert!(m >= 0.98, "f16 {name}: {which} mask IoU {m} < 0.98");
+        }
+        let flat = |v: &Value| v.as_array().unwrap().iter().flat_map(f32s).collect::<Vec<_>>();
+        let worst = flat(&got["logits"]).iter().zip(flat(&c["logits"])).fold(0.0f32, |m, (a, b)| m.max((a - b).abs()));
+        eprintln!("f16 {name}: logits max abs diff {worst:.2e}");
+    }
 }

@@ -113,9 +113,9 @@ pub fn validate(decoder: &Path, data: &Path, batch_size: usize, device: &Device)
             labels.push(traj.actions[t]);
         }
         let out = model.forward(
-            to_device(cb, [n, 4], device),
+            crate::models::decoder::boxes_to_device(cb, n, device),
             to_device(ce, [n, c, h, w], device),
-            to_device(gb, [n, 4], device),
+            crate::models::decoder::boxes_to_device(gb, n, device),
             to_device(ge, [n, c, h, w], device),
         )?;
         let logits = to_host(out.logits)?.to_f32().expect("f32");

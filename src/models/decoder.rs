@@ -17,12 +17,12 @@
 //! (T² = pool_size⁴; 4096 for the released pool size 8).
 
 use burn::tensor::activation::silu;
-use burn::tensor::{Device, Tensor};
+use burn::tensor::{DType, Device, Tensor};
 use serde::Deserialize;
 
 use crate::checkpoint::{Checkpoint, HostTensor, TensorFile, Weights, random_file, to_device, to_host};
 use crate::error::{Error, Result};
-use crate::nn::Linear;
+use crate::nn::{Linear, half};
 
 fn d_embed() -> usize { 1024 }
 fn d_pool() -> usize { 8 }
@@ -136,7 +136,10 @@ impl ScoreDecoder {
     }
 
     /// Loads from weights with the PyTorch state-dict names; the caller calls [`Weights::finish`].
+    /// Always f32, whatever the device's default (`--precision f16`): it makes the decision, costs
+    /// ~10 MFLOP, and its box inputs are unnormalised panorama pixels, which f16 rounds to 1-2 px.
     pub fn load(w: &mut Weights, config: DecoderConfig) -> Result<Self> {
+        w.set_dtype(Some(DType::F32));
         let [b0, b2, f1, f2, f3, f4, hx, hy, hr] = config.layers();
         let lin = |w: &mut Weights, (p, i, o): (&str, usize, usize)| Linear::load(w, p, i, o, true);
         Ok(ScoreDecoder {
@@ -180,8 +183,12 @@ impl ScoreDecoder {
         let [b, c, _, _] = x.dims();
         let p = self.config.pool_size;
         // PyTorch: x / norm.clamp_min(eps); an all-zero vector gives 0 / 1e-12 = 0, never NaN.
-        let norm = (x.clone() * x.clone()).sum_dim(1).sqrt().clamp_min(1e-12);
-        let x = adaptive_avg_pool2d(x / norm, (p, p));
+        // In f32 (nn::half): 1024 squares can pass f16's range, and 1e-12 is 0 there.
+        let x = crate::nn::half::in_f32(x, |x| {
+            let norm = (x.clone() * x.clone()).sum_dim(1).sqrt().clamp_min(1e-12);
+            x / norm
+        });
+        let x = adaptive_avg_pool2d(x, (p, p));
         x.reshape([b, c, p * p]).swap_dims(1, 2)
     }
 
@@ -192,7 +199,9 @@ impl ScoreDecoder {
             .map_err(|e| Error::Input(format!("decoder: {e}")))?;
         let b = current_boxes.dims()[0];
         let t = self.config.tokens();
-        let boxes = Tensor::cat(vec![current_boxes, goal_boxes], 1);
+        // f32 throughout (see `load`); give it f32 boxes ([`boxes_to_device`]) to keep every pixel.
+        let boxes = half::to_f32(Tensor::cat(vec![current_boxes, goal_boxes], 1));
+        let (current_embeddings, goal_embeddings) = (half::to_f32(current_embeddings), half::to_f32(goal_embeddings));
         let box_features = silu(self.box_fc2.forward(silu(self.box_fc0.forward(boxes))));
         let cur = self.tokens(current_embeddings);
         let goal = self.tokens(goal_embeddings);
@@ -231,12 +240,18 @@ pub fn adaptive_avg_pool2d(x: Tensor<4>, out_hw: (usize, usize)) -> Tensor<4> {
     if (h, w) == (oh, ow) {
         return x;
     }
-    let device = x.device();
-    let pw = to_device(adaptive_pool_matrix(w, ow), [w, ow], &device);
-    let ph = to_device(adaptive_pool_matrix(h, oh), [h, oh], &device);
+    let options = (&x.device(), x.dtype());
+    let pw = to_device(adaptive_pool_matrix(w, ow), [w, ow], options);
+    let ph = to_device(adaptive_pool_matrix(h, oh), [h, oh], options);
     let x = x.reshape([n * c * h, w]).matmul(pw).reshape([n, c, h, ow]);
     let x = x.swap_dims(2, 3).reshape([n * c * ow, h]).matmul(ph).reshape([n, c, ow, oh]);
     x.swap_dims(2, 3)
+}
+
+/// Boxes `[n, 4]` (panorama pixels) onto `device` in f32 for [`ScoreDecoder::forward`]: f16, the
+/// device's default under `--precision f16`, would round them to 1-2 px.
+pub fn boxes_to_device(boxes: Vec<f32>, n: usize, device: &Device) -> Tensor<2> {
+    to_device(boxes, [n, 4], (device, DType::F32))
 }
 
 /// Std of seeded layer `prefix` with fan-in `d_in` in [`random_checkpoint`]:
@@ -291,7 +306,7 @@ pub fn infer(checkpoint: &std::path::Path, mut inputs: TensorFile, device: &Devi
     let model = ScoreDecoder::load(&mut w, config)?;
     w.finish()?;
     let emb = |t: HostTensor| to_device(t.to_f32().expect("checked F32"), [b, c, 16, 16], device);
-    let boxes = |t: HostTensor| to_device(t.to_f32().expect("checked F32"), [b, 4], device);
+    let boxes = |t: HostTensor| boxes_to_device(t.to_f32().expect("checked F32"), b, device);
     let out = model.forward(boxes(cur_b), emb(cur_e), boxes(goal_b), emb(goal_e))?;
     Ok(vec![("logits".into(), to_host(out.logits)?), ("score_matrix".into(), to_host(out.score_matrix)?)])
 }

@@ -4,7 +4,7 @@ use burn::module::{Module, Param};
 use burn::tensor::Tensor;
 
 use crate::checkpoint::Weights;
-use crate::nn::cpu;
+use crate::nn::{cpu, half};
 use crate::error::Result;
 
 /// Layer normalisation with learned scale and shift (biased variance, eps inside the root, as PyTorch).
@@ -22,8 +22,8 @@ impl LayerNorm {
     /// Loads `{prefix}.weight` and `{prefix}.bias`, both `[d]`.
     pub fn load(w: &mut Weights, prefix: &str, d: usize, eps: f64) -> Result<Self> {
         Ok(LayerNorm {
-            weight: Param::from_tensor(w.tensor(&format!("{prefix}.weight"), [d])?),
-            bias: Param::from_tensor(w.tensor(&format!("{prefix}.bias"), [d])?),
+            weight: Param::from_tensor(w.tensor_f32(&format!("{prefix}.weight"), [d])?),
+            bias: Param::from_tensor(w.tensor_f32(&format!("{prefix}.bias"), [d])?),
             eps,
         })
     }
@@ -39,6 +39,7 @@ impl LayerNorm {
             // SAFETY: layer_norm writes every element.
             return cpu::tensor(unsafe { cpu::written(out) }, dims);
         }
-        burn::tensor::module::layer_norm(x, self.weight.val(), Some(self.bias.val()), self.eps)
+        // In f32 under --precision f16 (nn::half); the weights are f32 there too (load).
+        half::in_f32(x, |x| burn::tensor::module::layer_norm(x, self.weight.val(), Some(self.bias.val()), self.eps))
     }
 }

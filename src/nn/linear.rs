@@ -9,7 +9,7 @@
 use std::sync::Arc;
 
 use burn::module::{Module, Param};
-use burn::tensor::{Device, Tensor};
+use burn::tensor::{Tensor, TensorCreationOptions};
 
 use crate::checkpoint::{Weights, to_device};
 use crate::error::Result;
@@ -51,7 +51,7 @@ impl Linear {
     pub fn load(w: &mut Weights, prefix: &str, d_in: usize, d_out: usize, bias: bool) -> Result<Self> {
         let weight = w.host(&format!("{prefix}.weight"), &[d_out, d_in])?;
         let bias = if bias { Some(w.host(&format!("{prefix}.bias"), &[d_out])?) } else { None };
-        Ok(Self::from_pytorch(weight, bias, d_in, d_out, w.device()))
+        Ok(Self::from_pytorch(weight, bias, d_in, d_out, w.options()))
     }
 
     /// Several PyTorch linears on the same input fused into one (their outputs
@@ -66,34 +66,37 @@ impl Linear {
             }
         }
         let bias = bias.then_some(biases);
-        Ok(Self::from_pytorch(weight, bias, d_in, prefixes.len() * d_out, w.device()))
+        Ok(Self::from_pytorch(weight, bias, d_in, prefixes.len() * d_out, w.options()))
     }
 
-    /// From host data in PyTorch layout (`weight` `[d_out, d_in]`).
-    pub fn from_pytorch(weight: Vec<f32>, bias: Option<Vec<f32>>, d_in: usize, d_out: usize, device: &Device) -> Self {
+    /// From host data in PyTorch layout (`weight` `[d_out, d_in]`), onto `&device` (its default
+    /// float dtype) or `(&device, dtype)`.
+    pub fn from_pytorch(weight: Vec<f32>, bias: Option<Vec<f32>>, d_in: usize, d_out: usize, options: impl Into<TensorCreationOptions>) -> Self {
         assert_eq!(weight.len(), d_in * d_out, "Linear::from_pytorch: {} values for [{d_out}, {d_in}]", weight.len());
-        if cpu::serves(device) {
+        let options = options.into();
+        if cpu::serves(&options.device) {
             let packed = cpu::Dense { weight: cpu::gemm::PackedB::from_nk(&weight, d_out, d_in), bias, scale: None };
             return Linear { weight: None, bias: None, scale: None, packed: Some(Arc::new(packed)), d_in, d_out };
         }
-        Self::from_in_out(transpose(&weight, d_out, d_in), bias, d_in, d_out, device)
+        Self::from_in_out(transpose(&weight, d_out, d_in), bias, d_in, d_out, options)
     }
 
     /// From host data already in `[d_in, d_out]` layout (e.g. a 2x2 transposed convolution's weight).
-    pub fn from_in_out(weight: Vec<f32>, bias: Option<Vec<f32>>, d_in: usize, d_out: usize, device: &Device) -> Self {
+    pub fn from_in_out(weight: Vec<f32>, bias: Option<Vec<f32>>, d_in: usize, d_out: usize, options: impl Into<TensorCreationOptions>) -> Self {
         assert_eq!(weight.len(), d_in * d_out, "Linear::from_in_out: {} values for [{d_in}, {d_out}]", weight.len());
-        if cpu::serves(device) {
+        let options = options.into();
+        if cpu::serves(&options.device) {
             let packed = cpu::Dense { weight: cpu::gemm::PackedB::from_kn(&weight, d_in, d_out, d_out), bias, scale: None };
             return Linear { weight: None, bias: None, scale: None, packed: Some(Arc::new(packed)), d_in, d_out };
         }
-        let weight = to_device(weight, [d_in, d_out], device);
-        let bias = bias.map(|b| Param::from_tensor(to_device(b, [d_out], device)));
+        let weight = to_device(weight, [d_in, d_out], options.clone());
+        let bias = bias.map(|b| Param::from_tensor(to_device(b, [d_out], options)));
         Linear { weight: Some(Param::from_tensor(weight)), bias, scale: None, packed: None, d_in, d_out }
     }
 
     /// The same layer with its output multiplied per channel by `scale` `[out]`
     /// (fused into the matmul's epilogue on the CPU path).
-    pub fn with_scale(mut self, scale: Vec<f32>, device: &Device) -> Self {
+    pub fn with_scale(mut self, scale: Vec<f32>, device: &burn::tensor::Device) -> Self {
         assert_eq!(scale.len(), self.d_out, "Linear::with_scale: {} values for {} outputs", scale.len(), self.d_out);
         match &mut self.packed {
             Some(p) => Arc::make_mut(p).scale = Some(scale),

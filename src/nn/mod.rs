@@ -3,6 +3,7 @@
 pub mod activation;
 pub mod attention;
 pub mod cpu;
+pub mod half;
 pub mod interpolate;
 pub mod layer_norm;
 pub mod linear;

@@ -1,14 +1,16 @@
 //! `--debug-dir`: PNGs of what a step saw. For goal and current: the panorama
 //! with everything outside the mask dimmed to a quarter, the mask's tight box
 //! (green for current, red for goal) and the detector's box (yellow), and the
-//! other observation's box for comparison.
+//! other observation's box for comparison. And the masks themselves, `goal_mask.png` and
+//! `current_mask.png` (white = object), to compare with another run's.
 
 use std::path::Path;
 
-use image::{Rgb, RgbImage};
+use image::{GrayImage, Luma, Rgb, RgbImage};
 
 use super::policy::Observation;
 use super::views::ViewSet;
+use super::Mask;
 use crate::error::{Error, Result};
 
 const CURRENT: Rgb<u8> = Rgb([0, 220, 0]);
@@ -56,7 +58,12 @@ pub fn render(views: &ViewSet, obs: &Observation, own: Rgb<u8>, other_box: [f32;
     img
 }
 
-/// Writes `goal.png` and `current.png` into `dir` (created if needed).
+/// The mask as an 8-bit image: 255 on the object, 0 elsewhere.
+pub fn mask_image(mask: &Mask) -> GrayImage {
+    GrayImage::from_fn(mask.width() as u32, mask.height() as u32, |x, y| Luma([if mask.get(y as usize, x as usize) { 255 } else { 0 }]))
+}
+
+/// Writes `goal.png`, `current.png`, `goal_mask.png` and `current_mask.png` into `dir` (created if needed).
 pub fn write(dir: &Path, goal_views: &ViewSet, goal: &Observation, current_views: &ViewSet, current: &Observation) -> Result<()> {
     std::fs::create_dir_all(dir).map_err(|e| Error::io(dir, e))?;
     for (name, img) in [
@@ -65,6 +72,10 @@ pub fn write(dir: &Path, goal_views: &ViewSet, goal: &Observation, current_views
     ] {
         let path = dir.join(name);
         img.save(&path).map_err(|e| Error::Input(format!("{}: cannot write the debug image: {e}", path.display())))?;
+    }
+    for (name, mask) in [("goal_mask.png", &goal.mask), ("current_mask.png", &current.mask)] {
+        let path = dir.join(name);
+        mask_image(mask).save(&path).map_err(|e| Error::Input(format!("{}: cannot write the debug image: {e}", path.display())))?;
     }
     Ok(())
 }

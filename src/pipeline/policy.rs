@@ -427,7 +427,7 @@ impl Policy {
         let d = &self.models.decoder;
         let device = self.models.dinov2.device().clone();
         let logits = timings.time("decoder", || {
-            let boxes = |b: [f32; 4]| to_device(b.to_vec(), [1, 4], &device);
+            let boxes = |b: [f32; 4]| crate::models::decoder::boxes_to_device(b.to_vec(), 1, &device);
             let emb = |o: &ObjectEmbedding| {
                 let [c, h, w] = o.embedding.dims();
                 o.embedding.clone().reshape([1, c, h, w])

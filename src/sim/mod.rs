@@ -144,6 +144,7 @@ pub fn run(cmd: SimCommand) -> Result<()> {
             a.precision.check()?;
             crate::runtime::set_threads(a.threads)?;
             let device = crate::device::parse(&a.device)?;
+            a.precision.apply(&device, &a.device)?;
             let driver = match a.policy {
                 DriverKind::Expert => rollout::Driver::Expert,
                 DriverKind::Policy => {

@@ -103,9 +103,16 @@ pub fn tempdir() -> tempfile::TempDir {
 /// Runs `lastmeter infer <model>` through the binary, writing `out_dir/out.safetensors`;
 /// returns (success, stderr, whether OUT exists). A panic or internal error fails the test.
 pub fn infer_cli(model: &str, ckpt: &Path, inputs: &Path, out_dir: &Path) -> (bool, String, bool) {
+    infer_cli_with(model, ckpt, inputs, out_dir, &[])
+}
+
+/// [`infer_cli`] with more arguments (`--device wgpu --precision f16`).
+pub fn infer_cli_with(model: &str, ckpt: &Path, inputs: &Path, out_dir: &Path, extra: &[&str]) -> (bool, String, bool) {
     let out = out_dir.join("out.safetensors");
     let o = std::process::Command::new(env!("CARGO_BIN_EXE_lastmeter"))
-        .args(["infer", model, "--checkpoint"])
+        .args(["infer", model])
+        .args(extra)
+        .arg("--checkpoint")
         .arg(ckpt)
         .arg("--inputs")
         .arg(inputs)

@@ -63,8 +63,8 @@ impl ClassHead {
         let [b, p, _] = feats.dims();
         let q = queries.dims()[1];
         let img = self.dense0.forward(feats.clone());
-        let img = img.clone() / (l2(img) + 1e-6);
-        let queries = queries.clone() / (l2(queries) + 1e-6);
+        let img = unit(img);
+        let queries = unit(queries);
         let logits = img.matmul(queries.swap_dims(1, 2));
         let shift = self.logit_shift.forward(feats.clone());
         let scale = elu(self.logit_scale.forward(feats)) + 1.0;
@@ -73,9 +73,9 @@ impl ClassHead {
     }
 }
 
-/// L2 norm over the last dimension, kept: `[.., D] -> [.., 1]`.
-fn l2(x: Tensor<3>) -> Tensor<3> {
-    (x.clone() * x).sum_dim(2).sqrt()
+/// `x / (‖x‖₂ + 1e-6)` over the last dimension, in f32 (nn::half).
+fn unit(x: Tensor<3>) -> Tensor<3> {
+    crate::nn::half::in_f32(x, |x| x.clone() / ((x.clone() * x).sum_dim(2).sqrt() + 1e-6))
 }
 
 /// `nn.ELU()` (alpha 1): `x` for `x > 0`, `exp(x) - 1` otherwise.

@@ -181,9 +181,9 @@ impl TextTower {
         let index = Tensor::<1, Int>::from_data(TensorData::new(pooled_rows, [n]), &self.device);
         let pooled = self.final_layer_norm.forward(h.reshape([n * l, d]).select(0, index));
         let embeds = self.projection.forward(pooled);
-        let norm = (embeds.clone() * embeds.clone()).sum_dim(1).sqrt();
+        let embeds = crate::nn::half::in_f32(embeds, |e| e.clone() / (e.clone() * e).sum_dim(1).sqrt());
         let valid = (0..n).map(|r| text.input_ids[r * l] > 0).collect();
-        Ok(TextEmbeds { embeds: embeds / norm, valid })
+        Ok(TextEmbeds { embeds, valid })
     }
 
     /// The config it was built from.

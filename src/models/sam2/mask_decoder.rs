@@ -22,7 +22,7 @@ use burn::tensor::{Device, Tensor};
 
 use crate::checkpoint::{Weights, to_device};
 use crate::error::Result;
-use crate::nn::{Activation, LayerNorm, Linear};
+use crate::nn::{Activation, LayerNorm, Linear, half};
 
 use super::config::MaskDecoderConfig;
 use super::two_way::{FeedForward, TwoWayTransformer, norm_shapes};
@@ -231,8 +231,9 @@ impl MaskDecoder {
             let best_iou = multi_iou.gather(1, best);
             let delta = self.config.dynamic_multimask_stability_delta as f32;
             let flat = single.clone().reshape([bn, uh * uw]);
-            let area_i = flat.clone().greater_elem(delta).float().sum_dim(1);
-            let area_u = flat.greater_elem(-delta).float().sum_dim(1);
+            // Counts of up to 256 * 256 pixels: f32 (nn::half), whatever the precision.
+            let area_i = half::to_f32(flat.clone().greater_elem(delta).float()).sum_dim(1);
+            let area_u = half::to_f32(flat.greater_elem(-delta).float()).sum_dim(1);
             let stability = (area_i / area_u.clone().clamp_min(1.0)).mask_fill(area_u.equal_elem(0.0), 1.0);
             let stable = stability.greater_equal_elem(self.config.dynamic_multimask_stability_thresh as f32); // [BN, 1]
             let masks = best_masks.mask_where(stable.clone().reshape([bn, 1, 1, 1]).expand([bn, 1, uh, uw]), single);
