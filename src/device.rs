@@ -1,7 +1,6 @@
 //! Run-time choice of compute device (`--device cpu|wgpu|vulkan|cuda`), and what this
 //! build can say about the GPU behind one (`lastmeter devices`).
 
-use burn::backend::DispatchDevice;
 use burn::tensor::Device;
 
 use crate::error::{Error, Result};
@@ -40,11 +39,12 @@ pub fn gpu_names() -> Vec<&'static str> {
 
 /// Whether `device` is a GPU device (a cubecl runtime: wgpu, vulkan, cuda), not a CPU backend.
 pub fn is_gpu(device: &Device) -> bool {
-    match device.as_dispatch() {
-        #[cfg(any(feature = "wgpu", feature = "cuda"))]
-        DispatchDevice::Cube(_) => true,
-        _ => false,
+    #[cfg(any(feature = "wgpu", feature = "cuda"))]
+    if matches!(device.as_dispatch(), burn::backend::DispatchDevice::Cube(_)) {
+        return true;
     }
+    let _ = device;
+    false
 }
 
 /// The device as its runtime names it (`NVIDIA H100 80GB HBM3`, `llvmpipe (LLVM 19.1.7, 256 bits)`),
