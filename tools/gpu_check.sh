@@ -7,7 +7,7 @@
 #   tools/gpu_check.sh --build                 # here: the release binaries, stripped and gzipped
 #                                              # into target/gpu/: lastmeter.gz (features gpu,vulkan:
 #                                              # SPIR-V on Vulkan), lastmeter-wgsl.gz (features gpu:
-#                                              # WGSL); ~52 MB in all
+#                                              # WGSL); 47 MB in all
 #   tools/gpu_check.sh [--bin target/gpu/lastmeter] [--runs 10] [--budget 480] [--out DIR]
 #                      [--devices "vulkan wgpu cuda"] [--cases "step dinov2 ..."] [--cpu]
 #
