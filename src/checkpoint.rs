@@ -321,8 +321,7 @@ impl Weights {
 
     /// Takes `key` with exactly `shape` as an f32 tensor on the device.
     pub fn tensor<const D: usize>(&mut self, key: &str, shape: [usize; D]) -> Result<Tensor<D>> {
-        let data = self.file.take_f32(key, &shape)?;
-        Ok(Tensor::from_data(TensorData::new(data, shape), self.options()))
+        self.tensor_as(key, &shape, shape)
     }
 
     /// Like [`Weights::tensor`] but always f32, whatever the device's default float dtype

@@ -54,11 +54,7 @@ struct ComputeArgs {
 impl ComputeArgs {
     /// Applies the thread count and precision; returns the device.
     fn init(&self) -> lastmeter::Result<burn::tensor::Device> {
-        self.precision.check()?;
-        lastmeter::runtime::set_threads(self.threads)?;
-        let device = lastmeter::device::parse(&self.device)?;
-        self.precision.apply(&device, &self.device)?;
-        Ok(device)
+        lastmeter::runtime::init(&self.device, self.threads, self.precision)
     }
 }
 

@@ -22,7 +22,8 @@ pub enum Precision {
 
 impl Precision {
     /// Errors when this build cannot honour the precision on any device (an option is never
-    /// silently ignored); [`Precision::apply`] checks it against the device.
+    /// silently ignored), before anything is loaded; [`Precision::apply`] then checks it
+    /// against the device.
     pub fn check(self) -> Result<()> {
         match self {
             Precision::F32 | Precision::F16 => Ok(()),
@@ -33,7 +34,6 @@ impl Precision {
     /// Makes `device` create its float tensors in this precision. Call before anything is
     /// loaded onto it: burn fixes a device's dtypes at its first tensor, once per process.
     pub fn apply(self, device: &Device, name: &str) -> Result<()> {
-        self.check()?;
         if self != Precision::F16 {
             return Ok(());
         }
@@ -53,6 +53,16 @@ impl Precision {
             Error::Backend(format!("--precision f16 on --device {name}: {e:?} (its dtypes were fixed by an earlier tensor in this process)"))
         })
     }
+}
+
+/// The compute options of every compute command, applied in the order they need: the thread
+/// pool, the device, then its precision (before any tensor is made on it). Returns the device.
+pub fn init(device: &str, threads: Option<usize>, precision: Precision) -> Result<Device> {
+    precision.check()?;
+    set_threads(threads)?;
+    let d = crate::device::parse(device)?;
+    precision.apply(&d, device)?;
+    Ok(d)
 }
 
 /// Sizes the CPU thread pool that every CPU op (burn's backends and lastmeter's

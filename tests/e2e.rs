@@ -320,13 +320,6 @@ fn step_on_wgpu_matches_pytorch() {
     assert!(worst <= 1e-2, "wgpu: logits {} vs {}: {worst:e}", got["logits"], c["logits"]);
 }
 
-/// Intersection over union of two masks (1.0 when both are empty).
-fn iou(a: &[bool], b: &[bool]) -> f64 {
-    let inter = a.iter().zip(b).filter(|(x, y)| **x && **y).count();
-    let union = a.iter().zip(b).filter(|(x, y)| **x || **y).count();
-    if union == 0 { 1.0 } else { inter as f64 / union as f64 }
-}
-
 /// `--precision f16` on wgpu (issue 14) keeps PyTorch f32's decisions on every case: the same
 /// action, classes, aux stop and stop, boxes within 2 px, masks with IoU >= 0.98. Its own
 /// process per case (burn fixes a device's dtypes once per process).
@@ -354,8 +347,10 @@ fn step_f16_on_wgpu_keeps_the_decisions() {
             assert!(worst <= 2.0, "f16 {name}: {what} {} vs {} (more than 2 px apart)", got[key], exp["box"]);
         }
         for (which, exp) in [("current", &c["current_obs"]), ("goal", &c["goal_obs"])] {
-            let got_mask = read_mask(&debug.join(format!("{which}_mask.png")));
-            let m = iou(&got_mask, &read_mask(&root().join(exp["mask"].as_str().unwrap())));
+            let mask = |p: &Path| lastmeter::pipeline::Mask::new(640, 1920, read_mask(p)).unwrap();
+            let got_mask = mask(&debug.join(format!("{which}_mask.png")));
+            // Both empty (nothing detected) agree fully.
+            let m = lastmeter::pipeline::mask_iou(&got_mask, &mask(&root().join(exp["mask"].as_str().unwrap()))).unwrap().unwrap_or(1.0);
             eprintln!("f16 {name}: {which} mask IoU {m:.5} with PyTorch's");
             assert!(m >= 0.98, "f16 {name}: {which} mask IoU {m} < 0.98");
         }

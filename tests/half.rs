@@ -70,8 +70,8 @@ fn f16_bar(model: &str) -> f32 {
 }
 
 /// Whether the wgpu adapter runs f16 (`lastmeter devices`); without one, or without f16
-/// shaders, the f16 tests skip loudly (LASTMETER_REQUIRE_WGPU=1 makes a missing adapter fail,
-/// as for every wgpu test).
+/// shaders, the f16 tests skip loudly, unless LASTMETER_REQUIRE_WGPU=1 (CI, where lavapipe
+/// has f16 shaders): then both fail.
 #[cfg(feature = "wgpu")]
 pub fn wgpu_f16() -> bool {
     if common::wgpu_device().is_none() {
@@ -81,6 +81,7 @@ pub fn wgpu_f16() -> bool {
     let stdout = String::from_utf8_lossy(&o.stdout);
     let line = stdout.lines().find(|l| l.contains("\"device\":\"wgpu\"")).unwrap_or_else(|| panic!("devices lists no wgpu: {stdout}"));
     let f16 = line.contains("\"f16\":true");
+    assert!(f16 || std::env::var("LASTMETER_REQUIRE_WGPU").as_deref() != Ok("1"), "LASTMETER_REQUIRE_WGPU=1, but no f16 shaders: {line}");
     if !f16 {
         eprintln!("skipped: the wgpu adapter has no f16 shaders ({line})");
     }

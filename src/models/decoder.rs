@@ -137,7 +137,7 @@ impl ScoreDecoder {
 
     /// Loads from weights with the PyTorch state-dict names; the caller calls [`Weights::finish`].
     /// Always f32, whatever the device's default (`--precision f16`): it makes the decision, costs
-    /// ~10 MFLOP, and its box inputs are unnormalised panorama pixels, which f16 rounds to 1-2 px.
+    /// ~36 MFLOP per sample at the released size, and its box inputs are unnormalised panorama pixels, which f16 rounds to 1-2 px.
     pub fn load(w: &mut Weights, config: DecoderConfig) -> Result<Self> {
         w.set_dtype(Some(DType::F32));
         let [b0, b2, f1, f2, f3, f4, hx, hy, hr] = config.layers();

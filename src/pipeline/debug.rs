@@ -6,7 +6,7 @@
 
 use std::path::Path;
 
-use image::{GrayImage, Luma, Rgb, RgbImage};
+use image::{DynamicImage, GrayImage, Luma, Rgb, RgbImage};
 
 use super::policy::Observation;
 use super::views::ViewSet;
@@ -67,15 +67,13 @@ pub fn mask_image(mask: &Mask) -> GrayImage {
 pub fn write(dir: &Path, goal_views: &ViewSet, goal: &Observation, current_views: &ViewSet, current: &Observation) -> Result<()> {
     std::fs::create_dir_all(dir).map_err(|e| Error::io(dir, e))?;
     for (name, img) in [
-        ("goal.png", render(goal_views, goal, GOAL, current.box_or_zeros(), CURRENT)),
-        ("current.png", render(current_views, current, CURRENT, goal.box_or_zeros(), GOAL)),
+        ("goal.png", render(goal_views, goal, GOAL, current.box_or_zeros(), CURRENT).into()),
+        ("current.png", render(current_views, current, CURRENT, goal.box_or_zeros(), GOAL).into()),
+        ("goal_mask.png", DynamicImage::from(mask_image(&goal.mask))),
+        ("current_mask.png", mask_image(&current.mask).into()),
     ] {
         let path = dir.join(name);
         img.save(&path).map_err(|e| Error::Input(format!("{}: cannot write the debug image: {e}", path.display())))?;
-    }
-    for (name, mask) in [("goal_mask.png", &goal.mask), ("current_mask.png", &current.mask)] {
-        let path = dir.join(name);
-        mask_image(mask).save(&path).map_err(|e| Error::Input(format!("{}: cannot write the debug image: {e}", path.display())))?;
     }
     Ok(())
 }

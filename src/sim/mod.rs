@@ -141,10 +141,7 @@ pub fn run(cmd: SimCommand) -> Result<()> {
             Ok(())
         }
         SimCommand::Rollout(a) => {
-            a.precision.check()?;
-            crate::runtime::set_threads(a.threads)?;
-            let device = crate::device::parse(&a.device)?;
-            a.precision.apply(&device, &a.device)?;
+            let device = crate::runtime::init(&a.device, a.threads, a.precision)?;
             let driver = match a.policy {
                 DriverKind::Expert => rollout::Driver::Expert,
                 DriverKind::Policy => {

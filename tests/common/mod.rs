@@ -56,12 +56,11 @@ pub fn wgpu_device() -> Option<Device> {
     }
 }
 
-/// INTERFACES.md's error: max |got - expected| / max(1, max |expected|).
+/// INTERFACES.md's error: max |got - expected| / max(1, max |expected|) (`lastmeter::infer::rel_err`,
+/// what `lastmeter compare` prints).
 pub fn rel_err(got: &[f32], expected: &[f32]) -> f32 {
     assert_eq!(got.len(), expected.len());
-    let scale = expected.iter().fold(1.0f32, |m, x| m.max(x.abs()));
-    let diff = got.iter().zip(expected).fold(0.0f32, |m, (a, b)| m.max((a - b).abs()));
-    if got.iter().any(|x| !x.is_finite()) { f32::INFINITY } else { diff / scale }
+    lastmeter::infer::rel_err(got, expected)
 }
 
 /// Compares every tensor of `expected` with the same name in `got`; returns the
