@@ -6,6 +6,7 @@
     python tools/bench_torch.py owlv2_text   # text tower, one prompt
     python tools/bench_torch.py sam2_image      # hiera-large image embeddings, 1024x1024
     python tools/bench_torch.py sam2_decoder    # prompt encoder + mask decoder, 1 box
+    python tools/bench_torch.py attention_owlv2 # SDPA alone on benches/attention.rs's shapes
     python tools/bench_torch.py step_reference  # the whole step as the reference runs it (goal every step)
     python tools/bench_torch.py step_cached     # the whole step with the goal computed once
 
@@ -113,6 +114,22 @@ def decoder_case():
     return "decoder released_b1_forward", lambda: model(cur_b, cur_e, goal_b, goal_e)
 
 
+# benches/attention.rs's shapes: (batch, heads, tokens, head_dim).
+ATTENTION_SHAPES = {"dinov2": (1, 16, 1161, 64), "owlv2": (1, 12, 3601, 64),
+                    "sam2_global": (1, 8, 4096, 72), "sam2_window": (1024, 2, 64, 72)}
+
+
+def _attention_case(shape):
+    def case():
+        b, h, n, hd = ATTENTION_SHAPES[shape]
+        # From one fused [B, N, 3D] projection, as the models' attention reads it.
+        qkv = torch.randn(b, n, 3, h, hd).permute(2, 0, 3, 1, 4)
+        q, k, v = qkv[0], qkv[1], qkv[2]
+        sdpa = torch.nn.functional.scaled_dot_product_attention
+        return f"attention {shape} sdpa", lambda: sdpa(q, k, v).transpose(1, 2).reshape(b, n, h * hd)
+    return case
+
+
 def _real_pipeline():
     """TorchPipeline at the real sizes (random init), with the committed CLIP tokenizer files."""
     sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
@@ -184,7 +201,8 @@ CASES = {"decoder": decoder_case, "dinov2": dinov2_case, "owlv2": owlv2_case, "o
          "sam2_image": sam2_image_case, "sam2_decoder": sam2_decoder_case,
          "step_reference": step_reference_case, "step_cached": step_cached_case,
          # `lastmeter bench step`'s name for the warm step.
-         "step": step_cached_case}
+         "step": step_cached_case,
+         **{f"attention_{a}": _attention_case(a) for a in ATTENTION_SHAPES}}
 
 
 def peak_rss_mb():

@@ -6,17 +6,26 @@
 //! transposed, as A-panels too; per tile of `NR` queries the scores are
 //! computed transposed, `S^T = K Q^T` (`[Nk][NR]`, keys down, queries across),
 //! so that the softmax over keys is a column-wise reduction in whole vectors
-//! and `S^T` itself is already the packed B operand of `O^T = V^T P^T`. The
-//! whole key range of a tile is held at once (an exact two-pass softmax, no
-//! running rescale); the micro-kernel is the GEMM's.
+//! and `S^T` itself is already the packed B operand of `O^T = V^T P^T`. Keys
+//! go by chunks of [`KEYS`] with an online softmax (a running max per query;
+//! the sums and `O^T` rescale when it grows), so that a chunk's scores never
+//! leave L1; the micro-kernel is the GEMM's.
 
 use std::cell::RefCell;
 use std::mem::MaybeUninit;
 
 use rayon::prelude::*;
 
-use super::gemm::{AlignedBuf, KC, Kernel, MR, NR, SendPtr, pack_a, tile};
+use super::gemm::{AlignedBuf, Kernel, MR, NR, SendPtr, pack_a, tile};
 use super::math;
+
+/// Keys per chunk of the online softmax (a multiple of `MR`: whole key panels). A chunk's
+/// scores for one query tile (`KEYS x NR`, 28 KiB) stay in L1 from the product that writes
+/// them through the max, the exp and the product that reads them; its key and value panels
+/// (56 KiB each at head width 64) in L2. A tile's scores over every key at once, as an exact
+/// two-pass softmax holds them, are 460 KB for OWLv2's 3601 tokens: they went to L3 and back
+/// three times (Zen 3's L2 is 512 KiB).
+const KEYS: usize = 16 * MR;
 
 /// Where the heads of one operand lie: element `(b, h, t, d)` is
 /// `data[offset + b * batch_stride + t * token_stride + h * head_stride + d]`.
@@ -183,55 +192,90 @@ fn head(
     // Values transposed, as A panels [nk][MR]: O^T = V^T . P^T reduces over keys.
     sc.v_panels.resize(vp * nk * MR);
     let vpan = sc.v_panels.as_mut_slice();
+    let whole = hd / MR;
     for key in 0..nk {
         let src = &v.data[v.at(b, h, key)..][..hd];
-        for p in 0..vp {
-            let dst = &mut vpan[(p * nk + key) * MR..][..MR];
-            let w = MR.min(hd - p * MR);
-            dst[..w].copy_from_slice(&src[p * MR..][..w]);
+        // Whole panels as fixed-size copies (inline moves; a copy of a run-time length
+        // calls memmove, 12 % of the time of SAM2's 64-token windows).
+        for (p, part) in src.chunks_exact(MR).enumerate() {
+            let dst: &mut [f32; MR] = (&mut vpan[(p * nk + key) * MR..][..MR]).try_into().unwrap();
+            *dst = part.try_into().unwrap();
+        }
+        if whole < vp {
+            let dst = &mut vpan[(whole * nk + key) * MR..][..MR];
+            let w = hd - whole * MR;
+            for (d, s) in dst.iter_mut().zip(&src[whole * MR..]) {
+                *d = *s;
+            }
             dst[w..].fill(0.0);
         }
     }
     sc.q_t.resize(hd * NR);
-    sc.s_t.resize(nk_pad * NR);
+    sc.s_t.resize(KEYS.min(nk_pad) * NR);
     sc.o_t.resize(vp * MR * NR);
-    let mut sums = [0.0f32; NR];
     for t in t0..t1 {
         let q0 = t * NR;
         let nt = NR.min(nq - q0);
         // Q^T tile [hd][NR], scaled, zero columns past the last query.
         let qt = sc.q_t.as_mut_slice();
         pack_qt(&q.data[q.at(b, h, q0)..], q.token_stride, nt, hd, scale, qt);
-        let st = sc.s_t.as_mut_slice();
-        for p in 0..kp {
-            // SAFETY: panel p holds hd * MR floats, the Q^T tile hd * NR; rows p*MR.. of S^T are in the buffer.
-            unsafe { tile(kernel, hd, kpan[p * hd * MR..].as_ptr(), qt.as_ptr(), st[p * MR * NR..].as_mut_ptr(), NR, MR, NR, false) };
-        }
-        if let Some(m) = mask {
-            for j in 0..nt {
-                let base = b * m.batch_stride + h * m.head_stride + (q0 + j) * m.query_stride;
-                for (key, &hidden) in m.hidden[base..][..nk].iter().enumerate() {
-                    if hidden {
-                        st[key * NR + j] = f32::NEG_INFINITY;
+        let ot = sc.o_t.as_mut_slice();
+        // The online softmax, chunk by chunk of keys: `max` is each query's largest score
+        // so far (-inf while every key it saw was hidden), `sums` its sum of exp(score - max),
+        // O^T its sum of exp(score - max) v; a larger max rescales both.
+        let mut max = [f32::NEG_INFINITY; NR];
+        let mut sums = [0.0f32; NR];
+        for k0 in (0..nk).step_by(KEYS) {
+            let kc = KEYS.min(nk - k0);
+            let st = &mut sc.s_t.as_mut_slice()[..kc * NR];
+            for (i, p) in (k0 / MR..(k0 + kc).div_ceil(MR)).enumerate() {
+                let rows = MR.min(k0 + kc - p * MR);
+                // SAFETY: panel p holds hd * MR floats, the Q^T tile hd * NR; rows i*MR.. of the chunk's S^T
+                // (`rows` of them, the chunk's last key at most) are in the buffer.
+                unsafe { tile(kernel, hd, kpan[p * hd * MR..].as_ptr(), qt.as_ptr(), st[i * MR * NR..].as_mut_ptr(), NR, rows, NR, false) };
+            }
+            if let Some(m) = mask {
+                for j in 0..nt {
+                    let base = b * m.batch_stride + h * m.head_stride + (q0 + j) * m.query_stride + k0;
+                    for (key, &hidden) in m.hidden[base..][..kc].iter().enumerate() {
+                        if hidden {
+                            st[key * NR + j] = f32::NEG_INFINITY;
+                        }
                     }
                 }
             }
-        }
-        softmax_columns(&mut st[..nk * NR], &mut sums);
-        let ot = sc.o_t.as_mut_slice();
-        for k0 in (0..nk).step_by(KC) {
-            let kc = KC.min(nk - k0);
+            let before = max;
+            column_max(st, &mut max);
+            // A query that has seen no visible key subtracts 0: its exps are exactly 0.
+            let shift = max.map(|m| if m == f32::NEG_INFINITY { 0.0 } else { m });
+            let mut chunk_sums = [0.0f32; NR];
+            exp_columns(st, &shift, &mut chunk_sums);
+            let first = k0 == 0;
+            if first {
+                sums = chunk_sums;
+            } else {
+                // exp(-inf - max) = 0: the keys before were all hidden (their O^T and sum are 0).
+                let alpha: [f32; NR] = std::array::from_fn(|j| if before[j] == max[j] { 1.0 } else { math::exp(before[j] - shift[j]) });
+                for j in 0..NR {
+                    sums[j] = sums[j].mul_add(alpha[j], chunk_sums[j]);
+                }
+                if alpha.iter().any(|&a| a != 1.0) {
+                    for row in ot[..hd * NR].chunks_exact_mut(NR) {
+                        for (o, a) in row.iter_mut().zip(&alpha) {
+                            *o *= a;
+                        }
+                    }
+                }
+            }
             for p in 0..vp {
-                // SAFETY: panel p has nk * MR floats (kc from k0), S^T nk * NR (kc rows from k0); O^T has vp * MR rows.
+                // SAFETY: panel p has nk * MR floats (kc from k0), the chunk's S^T kc * NR; O^T has vp * MR rows,
+                // of which this panel's min(MR, hd - p MR) hold head dimensions.
                 unsafe {
-                    tile(kernel, kc, vpan[(p * nk + k0) * MR..].as_ptr(), st[k0 * NR..].as_ptr(), ot[p * MR * NR..].as_mut_ptr(), NR, MR, NR, k0 > 0)
+                    tile(kernel, kc, vpan[(p * nk + k0) * MR..].as_ptr(), st.as_ptr(), ot[p * MR * NR..].as_mut_ptr(), NR, MR.min(hd - p * MR), NR, !first)
                 };
             }
         }
-        let mut inv = [0.0f32; NR];
-        for (i, &s) in inv.iter_mut().zip(&sums) {
-            *i = if s > 0.0 { 1.0 / s } else { 0.0 };
-        }
+        let inv = sums.map(|s| if s > 0.0 { 1.0 / s } else { 0.0 });
         // SAFETY: rows (b, q0..q0 + nt) of out, columns h*hd..(h+1)*hd: inside out, and only this task writes them.
         unsafe { unpack_ot(ot, hd, nt, &inv, out.0.add((b * nq + q0) * width + h * hd), width) };
     }
@@ -304,35 +348,44 @@ unsafe fn unpack_ot(ot: &[f32], hd: usize, nt: usize, inv: &[f32; NR], out: *mut
     }
 }
 
-/// Column-wise `exp(x - max)` in place over rows of `NR`, with the column sums.
-/// A column of `-inf` (nothing visible) becomes zeros with sum 0.
-fn softmax_columns(st: &mut [f32], sums: &mut [f32; NR]) {
+/// `max[j] = max(max[j], st[r][j])` over the rows of `NR` of a chunk of scores.
+fn column_max(st: &[f32], max: &mut [f32; NR]) {
     #[cfg(target_arch = "x86_64")]
     if super::avx512() {
         // SAFETY: the CPU has AVX-512F.
-        unsafe { avx512::softmax_columns(st, sums) };
+        unsafe { avx512::column_max(st, max) };
         return;
     }
     #[cfg(target_arch = "x86_64")]
     if super::avx2() {
-        // SAFETY: the CPU has AVX2 and FMA.
-        unsafe { avx2::softmax_columns(st, sums) };
+        // SAFETY: the CPU has AVX2.
+        unsafe { avx2::column_max(st, max) };
         return;
     }
-    let mut max = [f32::NEG_INFINITY; NR];
     for row in st.chunks_exact(NR) {
         for (m, &x) in max.iter_mut().zip(row) {
             *m = m.max(x);
         }
     }
-    for m in &mut max {
-        if *m == f32::NEG_INFINITY {
-            *m = 0.0;
-        }
+}
+
+/// `st[r][j] = exp(st[r][j] - shift[j])` in place over the rows of `NR` (every score is at
+/// most its column's shift, or -inf), with the column sums added to `sums`.
+fn exp_columns(st: &mut [f32], shift: &[f32; NR], sums: &mut [f32; NR]) {
+    #[cfg(target_arch = "x86_64")]
+    if super::avx512() {
+        // SAFETY: the CPU has AVX-512F.
+        unsafe { avx512::exp_columns(st, shift, sums) };
+        return;
     }
-    sums.fill(0.0);
+    #[cfg(target_arch = "x86_64")]
+    if super::avx2() {
+        // SAFETY: the CPU has AVX2 and FMA.
+        unsafe { avx2::exp_columns(st, shift, sums) };
+        return;
+    }
     for row in st.chunks_exact_mut(NR) {
-        for ((x, m), s) in row.iter_mut().zip(&max).zip(sums.iter_mut()) {
+        for ((x, m), s) in row.iter_mut().zip(shift).zip(sums.iter_mut()) {
             *x = math::exp(*x - m);
             *s += *x;
         }
@@ -374,26 +427,43 @@ mod avx512 {
         }
     }
 
+    /// [`super::column_max`] on 16 lanes: the 32 columns as 2 vectors.
+    ///
     /// # Safety
-    /// The CPU must have AVX-512F; `st` holds whole rows of `NR` (= 32) values.
+    /// The CPU must have AVX-512F.
     #[target_feature(enable = "avx512f")]
-    pub unsafe fn softmax_columns(st: &mut [f32], sums: &mut [f32; NR]) {
+    pub unsafe fn column_max(st: &[f32], max: &mut [f32; NR]) {
         const { assert!(NR == 32) };
         let rows = st.len() / NR;
-        let p = st.as_mut_ptr();
-        // SAFETY: rows * NR floats from p; sums holds NR.
+        let p = st.as_ptr();
+        // SAFETY: rows * NR floats from p; max holds NR.
         unsafe {
-            let mut m0 = _mm512_set1_ps(f32::NEG_INFINITY);
-            let mut m1 = m0;
+            let mut m0 = _mm512_loadu_ps(max.as_ptr());
+            let mut m1 = _mm512_loadu_ps(max.as_ptr().add(16));
             for r in 0..rows {
                 m0 = _mm512_max_ps(m0, _mm512_loadu_ps(p.add(r * NR)));
                 m1 = _mm512_max_ps(m1, _mm512_loadu_ps(p.add(r * NR + 16)));
             }
-            let ninf = _mm512_set1_ps(f32::NEG_INFINITY);
-            m0 = _mm512_mask_mov_ps(m0, _mm512_cmp_ps_mask::<_CMP_EQ_OQ>(m0, ninf), _mm512_setzero_ps());
-            m1 = _mm512_mask_mov_ps(m1, _mm512_cmp_ps_mask::<_CMP_EQ_OQ>(m1, ninf), _mm512_setzero_ps());
-            let mut s0 = _mm512_setzero_ps();
-            let mut s1 = _mm512_setzero_ps();
+            _mm512_storeu_ps(max.as_mut_ptr(), m0);
+            _mm512_storeu_ps(max.as_mut_ptr().add(16), m1);
+        }
+    }
+
+    /// [`super::exp_columns`] on 16 lanes.
+    ///
+    /// # Safety
+    /// The CPU must have AVX-512F.
+    #[target_feature(enable = "avx512f")]
+    pub unsafe fn exp_columns(st: &mut [f32], shift: &[f32; NR], sums: &mut [f32; NR]) {
+        const { assert!(NR == 32) };
+        let rows = st.len() / NR;
+        let p = st.as_mut_ptr();
+        // SAFETY: rows * NR floats from p; shift and sums hold NR.
+        unsafe {
+            let m0 = _mm512_loadu_ps(shift.as_ptr());
+            let m1 = _mm512_loadu_ps(shift.as_ptr().add(16));
+            let mut s0 = _mm512_loadu_ps(sums.as_ptr());
+            let mut s1 = _mm512_loadu_ps(sums.as_ptr().add(16));
             for r in 0..rows {
                 let e0 = vm::exp(_mm512_sub_ps(_mm512_loadu_ps(p.add(r * NR)), m0));
                 let e1 = vm::exp(_mm512_sub_ps(_mm512_loadu_ps(p.add(r * NR + 16)), m1));
@@ -415,36 +485,63 @@ mod avx2 {
     use super::super::math::avx2 as vm;
     use super::NR;
 
-    /// [`super::softmax_columns`] on 8 lanes: the 32 columns as 4 vectors.
+    /// [`super::column_max`] on 8 lanes: the 32 columns as 4 vectors.
     ///
     /// # Safety
-    /// The CPU must have AVX2 and FMA; `st` holds whole rows of `NR` (= 32) values.
-    #[target_feature(enable = "avx2,fma")]
-    pub unsafe fn softmax_columns(st: &mut [f32], sums: &mut [f32; NR]) {
+    /// The CPU must have AVX2.
+    #[target_feature(enable = "avx2")]
+    pub unsafe fn column_max(st: &[f32], max: &mut [f32; NR]) {
         const { assert!(NR == 32) };
         let rows = st.len() / NR;
-        let p = st.as_mut_ptr();
-        // SAFETY: rows * NR floats from p; sums holds NR.
+        let p = st.as_ptr();
+        // SAFETY: rows * NR floats from p; max holds NR.
         unsafe {
-            let ninf = _mm256_set1_ps(f32::NEG_INFINITY);
-            let mut m = [ninf; 4];
+            let mut m = [_mm256_setzero_ps(); 4];
+            for (v, mv) in m.iter_mut().enumerate() {
+                *mv = _mm256_loadu_ps(max.as_ptr().add(8 * v));
+            }
             for r in 0..rows {
                 for (v, mv) in m.iter_mut().enumerate() {
                     *mv = _mm256_max_ps(*mv, _mm256_loadu_ps(p.add(r * NR + 8 * v)));
                 }
             }
-            for mv in &mut m {
-                // An all -inf column (nothing visible) subtracts 0: its exps are exactly 0.
-                *mv = _mm256_andnot_ps(_mm256_cmp_ps::<_CMP_EQ_OQ>(*mv, ninf), *mv);
+            for (v, mv) in m.iter().enumerate() {
+                _mm256_storeu_ps(max.as_mut_ptr().add(8 * v), *mv);
             }
-            let mut s = [_mm256_setzero_ps(); 4];
-            for r in 0..rows {
-                for v in 0..4 {
-                    let q = p.add(r * NR + 8 * v);
-                    let e = vm::exp(_mm256_sub_ps(_mm256_loadu_ps(q), m[v]));
-                    _mm256_storeu_ps(q, e);
-                    s[v] = _mm256_add_ps(s[v], e);
+        }
+    }
+
+    /// [`super::exp_columns`] on 8 lanes, with the exp of non-positive arguments.
+    ///
+    /// # Safety
+    /// The CPU must have AVX2 and FMA.
+    #[target_feature(enable = "avx2,fma")]
+    pub unsafe fn exp_columns(st: &mut [f32], shift: &[f32; NR], sums: &mut [f32; NR]) {
+        const { assert!(NR == 32) };
+        let rows = st.len() / NR;
+        let p = st.as_mut_ptr();
+        // SAFETY: rows * NR floats from p; shift and sums hold NR.
+        unsafe {
+            let (mut m, mut s) = ([_mm256_setzero_ps(); 4], [_mm256_setzero_ps(); 4]);
+            for v in 0..4 {
+                m[v] = _mm256_loadu_ps(shift.as_ptr().add(8 * v));
+                s[v] = _mm256_loadu_ps(sums.as_ptr().add(8 * v));
+            }
+            // Two rows (8 vectors) per step, their exps in lock step.
+            let mut x = [_mm256_setzero_ps(); 8];
+            let mut r = 0;
+            while r < rows {
+                let q = p.add(r * NR);
+                let n = if r + 2 <= rows { 8 } else { 4 };
+                for i in 0..n {
+                    x[i] = _mm256_sub_ps(_mm256_loadu_ps(q.add(8 * i)), m[i % 4]);
                 }
+                let e = vm::exp_nonpos_n(x);
+                for i in 0..n {
+                    _mm256_storeu_ps(q.add(8 * i), e[i]);
+                    s[i % 4] = _mm256_add_ps(s[i % 4], e[i]);
+                }
+                r += n / 4;
             }
             for (v, sv) in s.iter().enumerate() {
                 _mm256_storeu_ps(sums.as_mut_ptr().add(8 * v), *sv);
@@ -527,6 +624,43 @@ mod tests {
                 let out = init(out);
                 close(&out, &reference(s, &q, &k, &v, None, scale), &format!("{kernel:?} {s:?}"));
             }
+        }
+    }
+
+    /// Keys over several chunks of the online softmax: scores that grow from chunk to chunk
+    /// (every chunk rescales), queries whose first chunks are wholly hidden (their running
+    /// max starts at -inf), queries that see only the first chunk, one that sees nothing.
+    #[test]
+    fn keys_over_several_chunks_with_masks() {
+        let (batch, heads, nq, nk, hd) = (2, 3, 45, 3 * KEYS + 29, 64);
+        let s = Shape { batch, heads, nq, nk, head_dim: hd };
+        let q = rand(batch * heads * nq * hd, 11);
+        // Key j's scale grows with j: the largest scores sit in the last chunks.
+        let k: Vec<f32> = rand(batch * heads * nk * hd, 12).iter().enumerate().map(|(i, x)| x * (1.0 + 6.0 * ((i / hd) % nk) as f32 / nk as f32)).collect();
+        let v = rand(batch * heads * nk * hd, 13);
+        let hidden = |b: usize, _h: usize, i: usize, j: usize| match i % 4 {
+            0 => j < KEYS + 7 + b,    // the first chunk (and a bit) hidden
+            1 => j >= KEYS - 3,       // only the first chunk visible
+            2 => i == 6 || j % 5 == b, // a fully hidden row; scattered keys
+            _ => false,
+        };
+        let mut flags = vec![false; batch * nq * nk];
+        for b in 0..batch {
+            for i in 0..nq {
+                for j in 0..nk {
+                    flags[(b * nq + i) * nk + j] = hidden(b, 0, i, j);
+                }
+            }
+        }
+        let mask = Mask { hidden: &flags, batch_stride: nq * nk, head_stride: 0, query_stride: nk };
+        let scale = 1.0 / (hd as f32).sqrt();
+        let want = reference(s, &q, &k, &v, Some(&hidden), scale);
+        for kernel in kernels() {
+            let mut out = vec![MaybeUninit::new(f32::NAN); batch * nq * heads * hd];
+            attention_with(kernel, s, bhnd(&q, s, nq), bhnd(&k, s, nk), bhnd(&v, s, nk), Some(mask), scale, &mut out);
+            let out = init(out);
+            close(&out, &want, &format!("{kernel:?} chunks"));
+            assert!(out[6 * heads * hd..7 * heads * hd].iter().all(|&x| x == 0.0), "the hidden row is zeros");
         }
     }
 

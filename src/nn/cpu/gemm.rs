@@ -425,19 +425,38 @@ pub(crate) mod avx2 {
             3 => return unsafe { thin::<3>(kc, a, b, t) },
             _ => {}
         }
+        // Row groups covering exactly the tile's rows (no FMA on padding rows, such as
+        // attention's last 8 of a head of 64 in a 14-row panel), each of 4 or 5 rows where
+        // it can be (8 or 10 accumulators keep both FMA units busy; 3 rows only where the
+        // alternative is a padded group).
+        let groups: &[usize] = match t.rows {
+            4 => &[4],
+            5 => &[5],
+            6 => &[3, 3],
+            7 => &[4, 3],
+            8 => &[4, 4],
+            9 => &[5, 4],
+            10 => &[5, 5],
+            11 => &[4, 4, 3],
+            12 => &[4, 4, 4],
+            13 => &[5, 4, 4],
+            _ => &[5, 5, 4],
+        };
         for half in 0..2 {
             if 16 * half >= t.cols {
                 break;
             }
-            // SAFETY: forwarded; each group reads rows r0..r0 + R of the A panel and one half of the B panel.
-            unsafe {
-                group::<5>(kc, a, b.add(16 * half), t, 0, half);
-                if t.rows > 5 {
-                    group::<5>(kc, a.add(5), b.add(16 * half), t, 5, half);
+            let mut r0 = 0;
+            for &r in groups {
+                // SAFETY: forwarded; each group reads rows r0..r0 + r <= MR of the A panel and one half of the B panel.
+                unsafe {
+                    match r {
+                        3 => group::<3>(kc, a.add(r0), b.add(16 * half), t, r0, half),
+                        4 => group::<4>(kc, a.add(r0), b.add(16 * half), t, r0, half),
+                        _ => group::<5>(kc, a.add(r0), b.add(16 * half), t, r0, half),
+                    }
                 }
-                if t.rows > 10 {
-                    group::<4>(kc, a.add(10), b.add(16 * half), t, 10, half);
-                }
+                r0 += r;
             }
         }
     }
@@ -473,7 +492,6 @@ pub(crate) mod avx2 {
     #[allow(clippy::too_many_arguments)]
     #[target_feature(enable = "avx2")]
     pub unsafe fn transpose_rows(src: *const f32, lda: usize, h: usize, kc: usize, dst: *mut f32, stride: usize, width: usize, scale: f32, col_scale: Option<&[f32]>) {
-        let store_mask = vm::tail_mask(width);
         let sv = _mm256_set1_ps(scale);
         let mut k0 = 0;
         while k0 < kc {
@@ -493,10 +511,38 @@ pub(crate) mod avx2 {
                 // SAFETY: step k0 + j < kc owns dst[(k0 + j) * stride..][..width].
                 unsafe {
                     let d = dst.add((k0 + j) * stride);
-                    if width == 8 { _mm256_storeu_ps(d, v) } else { _mm256_maskstore_ps(d, store_mask, v) }
+                    if width == 8 { _mm256_storeu_ps(d, v) } else { store_first(d, v, width) }
                 }
             }
             k0 += 8;
+        }
+    }
+
+    /// The first `n < 8` lanes of `v` to `d`, by 4-, 2- and 1-lane stores: `vmaskmovps`
+    /// to memory is microcoded on Zen 2/3, and an A panel's last 6 rows (14 = 8 + 6)
+    /// take one such store per reduction step.
+    ///
+    /// # Safety
+    /// `d` has `n` writable floats.
+    #[inline]
+    #[target_feature(enable = "avx2")]
+    unsafe fn store_first(d: *mut f32, v: __m256, n: usize) {
+        let (mut d, mut n, mut part) = (d, n, _mm256_castps256_ps128(v));
+        // SAFETY: each store writes lanes below n of d (forwarded).
+        unsafe {
+            if n >= 4 {
+                _mm_storeu_ps(d, part);
+                part = _mm256_extractf128_ps::<1>(v);
+                (d, n) = (d.add(4), n - 4);
+            }
+            if n >= 2 {
+                _mm_store_sd(d.cast(), _mm_castps_pd(part));
+                part = _mm_movehl_ps(part, part);
+                (d, n) = (d.add(2), n - 2);
+            }
+            if n == 1 {
+                _mm_store_ss(d, part);
+            }
         }
     }
 
@@ -939,6 +985,41 @@ pub(crate) mod tests {
                         let r = p * MR + i;
                         let want = if r < rows { a[r * lda + kk] } else { 0.0 };
                         assert_eq!(out[(p * kc + kk) * MR + i], want, "rows {rows} kc {kc}: panel {p} k {kk} row {i}");
+                    }
+                }
+            }
+        }
+    }
+
+    /// The AVX2 transposes at every row count and store width (1..=8): lanes past the width
+    /// are never written, columns scaled as asked.
+    #[test]
+    #[cfg(target_arch = "x86_64")]
+    fn avx2_transpose_rows_at_every_width() {
+        if !super::super::avx2() {
+            eprintln!("skipped: this CPU has no AVX2 + FMA");
+            return;
+        }
+        let (kc, lda, stride) = (19, 23, 11);
+        let src = rand(8 * lda, 5);
+        let cs = rand(kc, 6);
+        for h in 0..=8 {
+            for width in 1..=8 {
+                for col_scale in [None, Some(&cs[..])] {
+                    let mut dst = vec![f32::NAN; kc * stride];
+                    // SAFETY: the CPU has AVX2; h rows of kc values from src; dst has kc rows of `stride >= width`.
+                    unsafe { avx2::transpose_rows(src.as_ptr(), lda, h, kc, dst.as_mut_ptr(), stride, width, 0.5, col_scale) };
+                    for k in 0..kc {
+                        for i in 0..stride {
+                            let got = dst[k * stride + i];
+                            if i >= width {
+                                assert!(got.is_nan(), "h {h} width {width}: lane {i} of step {k} written");
+                                continue;
+                            }
+                            let v = if i < h { src[i * lda + k] * 0.5 } else { 0.0 };
+                            let want = col_scale.map_or(v, |c| v * c[k]);
+                            assert_eq!(got, want, "h {h} width {width}: step {k} lane {i}");
+                        }
                     }
                 }
             }

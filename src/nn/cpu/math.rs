@@ -277,6 +277,54 @@ pub mod avx2 {
         _mm256_andnot_ps(tiny, _mm256_mul_ps(_mm256_mul_ps(y, p1), p2))
     }
 
+    /// `exp(x)` for `x <= 0`, the softmax's `exp(score - max)`: [`exp`]'s polynomial
+    /// (the same ~1-2 ulp) behind a cheaper range reduction, which only holds for
+    /// `n = round(x log2 e)` in -126..=0: `n` from one FMA against 1.5 * 2^23 (the sum's
+    /// low mantissa bits are `n`), `2^n` as one shift of those bits into the exponent
+    /// field, one multiply. 17 operations instead of 23. Below `EXP_LO` (and -inf,
+    /// a hidden key) 0; NaN stays NaN.
+    #[inline]
+    #[target_feature(enable = "avx2,fma")]
+    pub fn exp_nonpos(x: __m256) -> __m256 {
+        exp_nonpos_n([x])[0]
+    }
+
+    /// [`exp_nonpos`] of `N` vectors in lock step: each step for all of them before the
+    /// next, so that `N` independent chains of ~40 cycles' latency sit side by side in the
+    /// instruction stream (one vector at a time, the out-of-order window did not cover
+    /// them: ~18 cycles per vector, where the FMA units alone need ~6).
+    #[inline]
+    #[target_feature(enable = "avx2,fma")]
+    pub fn exp_nonpos_n<const N: usize>(x: [__m256; N]) -> [__m256; N] {
+        // Plain index loops, not array maps: test builds (opt-level 1) call a closure per vector.
+        const SHIFTER: f32 = 12_582_912.0; // 1.5 * 2^23
+        let (mut tiny, mut t, mut r, mut p) = ([_mm256_setzero_ps(); N], [_mm256_setzero_ps(); N], x, [_mm256_set1_ps(EXP_P[0]); N]);
+        for i in 0..N {
+            tiny[i] = _mm256_cmp_ps::<_CMP_LT_OQ>(x[i], _mm256_set1_ps(EXP_LO));
+            // max(lo, x), not max(x, lo): vmaxps returns its second operand for a NaN.
+            r[i] = _mm256_max_ps(_mm256_set1_ps(EXP_LO), x[i]);
+        }
+        for i in 0..N {
+            t[i] = _mm256_fmadd_ps(r[i], _mm256_set1_ps(LOG2E), _mm256_set1_ps(SHIFTER));
+        }
+        for i in 0..N {
+            let n = _mm256_sub_ps(t[i], _mm256_set1_ps(SHIFTER));
+            r[i] = _mm256_fnmadd_ps(n, _mm256_set1_ps(LN2_LO), _mm256_fnmadd_ps(n, _mm256_set1_ps(LN2_HI), r[i]));
+        }
+        for c in &EXP_P[1..] {
+            for i in 0..N {
+                p[i] = _mm256_fmadd_ps(p[i], r[i], _mm256_set1_ps(*c));
+            }
+        }
+        for i in 0..N {
+            let y = _mm256_add_ps(_mm256_fmadd_ps(_mm256_mul_ps(p[i], r[i]), r[i], r[i]), _mm256_set1_ps(1.0));
+            // t's bits are 0x4B40_0000 + n; shifted by 23 only n + 127 (mod 2^9) remains.
+            let pow2n = _mm256_castsi256_ps(_mm256_slli_epi32::<23>(_mm256_add_epi32(_mm256_castps_si256(t[i]), _mm256_set1_epi32(127))));
+            p[i] = _mm256_andnot_ps(tiny[i], _mm256_mul_ps(y, pow2n));
+        }
+        p
+    }
+
     /// `erf` on 8 lanes.
     #[inline]
     #[target_feature(enable = "avx2,fma")]
@@ -489,5 +537,44 @@ mod tests {
                 assert!((f[i] - erf(c[i])).abs() <= 1e-7, "erf({}): {} vs {}", c[i], f[i], erf(c[i]));
             }
         }
+    }
+
+    /// The softmax's 8-lane `exp` of non-positive arguments: within 2 ulp of the true value
+    /// where that is normal, 0 below `EXP_LO` and for -inf, NaN for NaN, and equal to
+    /// [`exp`] but for the last bit (its `n` rounds the exact `x log2 e`, not the product).
+    #[test]
+    #[cfg(target_arch = "x86_64")]
+    fn avx2_exp_nonpos_is_within_two_ulp() {
+        use std::arch::x86_64::*;
+        if !crate::nn::cpu::avx2() {
+            eprintln!("skipped: this CPU has no AVX2 + FMA");
+            return;
+        }
+        let special = [0.0, -0.0, -1e-30, -1e-7, -87.3, EXP_LO, -87.34, -88.0, -103.0, -1e30, f32::NEG_INFINITY, f32::NAN];
+        let xs: Vec<f32> = (0..=400_000).map(|i| i as f32 * -2.2e-4).chain(special).collect();
+        let mut worst = 0;
+        for c in xs.chunks(8) {
+            let mut x = [f32::NEG_INFINITY; 8];
+            x[..c.len()].copy_from_slice(c);
+            let mut e = [0.0f32; 8];
+            // SAFETY: the CPU has AVX2 and FMA; each array holds 8 floats.
+            unsafe { _mm256_storeu_ps(e.as_mut_ptr(), avx2::exp_nonpos(_mm256_loadu_ps(x.as_ptr()))) };
+            for (&x, &got) in x.iter().zip(&e) {
+                if x.is_nan() {
+                    assert!(got.is_nan(), "exp_nonpos(NaN) = {got}");
+                    continue;
+                }
+                let want = (x as f64).exp();
+                if x < EXP_LO {
+                    assert_eq!(got, 0.0, "exp_nonpos({x})");
+                    continue;
+                }
+                let ulp = (want as f32).to_bits().abs_diff(got.to_bits());
+                worst = worst.max(ulp);
+                assert!(ulp <= 2, "exp_nonpos({x}): {got} vs {want} ({ulp} ulp)");
+                assert!(got.to_bits().abs_diff(exp(x).to_bits()) <= 1, "exp_nonpos({x}) = {got}, exp: {}", exp(x));
+            }
+        }
+        eprintln!("exp_nonpos: worst {worst} ulp");
     }
 }
