@@ -589,6 +589,11 @@ mod tests {
         out
     }
 
+    /// One head-independent mask `[batch, nq, nk]` from `hidden(b, 0, i, j)`.
+    fn flags(batch: usize, nq: usize, nk: usize, hidden: &dyn Fn(usize, usize, usize, usize) -> bool) -> Vec<bool> {
+        (0..batch * nq * nk).map(|x| hidden(x / (nq * nk), 0, x / nk % nq, x % nk)).collect()
+    }
+
     fn bhnd(t: &[f32], s: Shape, n: usize) -> Heads<'_> {
         Heads { data: t, offset: 0, batch_stride: s.heads * n * s.head_dim, token_stride: s.head_dim, head_stride: n * s.head_dim }
     }
@@ -644,14 +649,7 @@ mod tests {
             2 => i == 6 || j % 5 == b, // a fully hidden row; scattered keys
             _ => false,
         };
-        let mut flags = vec![false; batch * nq * nk];
-        for b in 0..batch {
-            for i in 0..nq {
-                for j in 0..nk {
-                    flags[(b * nq + i) * nk + j] = hidden(b, 0, i, j);
-                }
-            }
-        }
+        let flags = flags(batch, nq, nk, &hidden);
         let mask = Mask { hidden: &flags, batch_stride: nq * nk, head_stride: 0, query_stride: nk };
         let scale = 1.0 / (hd as f32).sqrt();
         let want = reference(s, &q, &k, &v, Some(&hidden), scale);
@@ -686,14 +684,7 @@ mod tests {
         };
         let (q, k, v) = (split(0), split(1), split(2));
         let hidden = |b: usize, _h: usize, i: usize, j: usize| j > i || (b == 1 && j >= 30) || (b == 0 && i == 5);
-        let mut flags = vec![false; batch * n * n];
-        for b in 0..batch {
-            for i in 0..n {
-                for j in 0..n {
-                    flags[(b * n + i) * n + j] = hidden(b, 0, i, j);
-                }
-            }
-        }
+        let flags = flags(batch, n, n, &hidden);
         let mask = Mask { hidden: &flags, batch_stride: n * n, head_stride: 0, query_stride: n };
         let scale = 0.25;
         let want = reference(s, &q, &k, &v, Some(&hidden), scale);
