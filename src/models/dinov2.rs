@@ -132,7 +132,7 @@ impl Dinov2Config {
         if self.model_type != "dinov2_with_registers" {
             return Err(Error::config(path, "model_type", format!("expected \"dinov2_with_registers\", found {:?}", self.model_type)));
         }
-        if self.hidden_size == 0 || self.num_attention_heads == 0 || self.hidden_size % self.num_attention_heads != 0 {
+        if self.hidden_size == 0 || self.num_attention_heads == 0 || !self.hidden_size.is_multiple_of(self.num_attention_heads) {
             return Err(Error::config(
                 path,
                 "num_attention_heads",

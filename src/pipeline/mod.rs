@@ -134,7 +134,7 @@ impl Mask {
                 y2 = y;
             }
         }
-        (x1 != usize::MAX).then(|| PixelBox { x1: x1 as u32, y1: y1 as u32, x2: x2 as u32, y2: y2 as u32 })
+        (x1 != usize::MAX).then_some(PixelBox { x1: x1 as u32, y1: y1 as u32, x2: x2 as u32, y2: y2 as u32 })
     }
 
     /// `F.interpolate(mode="nearest")` to `height x width` (ATen's legacy nearest index rule).

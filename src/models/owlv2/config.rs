@@ -169,7 +169,7 @@ impl Owlv2Config {
                 return Err(Error::config(path, field, format!("unsupported activation {act:?}")));
             }
         }
-        if v.patch_size == 0 || v.image_size == 0 || v.image_size % v.patch_size != 0 {
+        if v.patch_size == 0 || v.image_size == 0 || !v.image_size.is_multiple_of(v.patch_size) {
             return Err(Error::config(
                 path,
                 "vision_config.image_size",

@@ -162,7 +162,7 @@ impl Owlv2ForObjectDetection {
     pub fn heads(&self, feats: Tensor<3>, queries: &TextEmbeds) -> Result<Owlv2Output> {
         let [b, p, _] = feats.dims();
         let n = queries.rows();
-        if n == 0 || n % b != 0 {
+        if n == 0 || !n.is_multiple_of(b) {
             return Err(Error::Input(format!("owlv2: {n} text queries for {b} images; expected a positive multiple of {b}")));
         }
         let q = n / b;

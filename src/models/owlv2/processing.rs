@@ -20,7 +20,7 @@ use crate::nn::interpolate::{Filter, resize};
 /// `OPENAI_CLIP_MEAN`.
 pub const CLIP_MEAN: [f32; 3] = [0.481_454_66, 0.457_827_5, 0.408_210_73];
 /// `OPENAI_CLIP_STD`.
-pub const CLIP_STD: [f32; 3] = [0.268_629_54, 0.261_302_58, 0.275_777_11];
+pub const CLIP_STD: [f32; 3] = [0.268_629_54, 0.261_302_6, 0.275_777_1];
 /// The score threshold of the reference pipeline.
 pub const DEFAULT_THRESHOLD: f32 = 0.2;
 
@@ -157,7 +157,7 @@ pub struct Detection {
 /// `post_process_object_detection` for one image: `logits` `[P, Q]`, `pred_boxes` `[P, 4]`,
 /// original size `(height, width)`; detections in patch order.
 pub fn postprocess(logits: &[f32], pred_boxes: &[f32], queries: usize, size: (usize, usize), threshold: f32) -> Result<Vec<Detection>> {
-    if queries == 0 || logits.len() % queries != 0 || pred_boxes.len() != logits.len() / queries * 4 {
+    if queries == 0 || !logits.len().is_multiple_of(queries) || pred_boxes.len() != logits.len() / queries * 4 {
         return Err(Error::Input(format!(
             "owlv2 post-processing: logits [P, {queries}] and pred_boxes [P, 4] do not match ({} and {} values)",
             logits.len(),
@@ -231,10 +231,10 @@ pub fn choose(dets: &[Detection], kept: &[usize], previous: Option<&[f32; 4]>) -
             let v = iou(&dets[i].bbox, prev);
             if v.is_nan() { 0.0 } else { v }
         };
-        if let Some((i, v)) = argmax(&overlap) {
-            if v > 0.0 {
-                return Some(i);
-            }
+        if let Some((i, v)) = argmax(&overlap)
+            && v > 0.0
+        {
+            return Some(i);
         }
     }
     argmax(&|i| dets[i].score).map(|(i, _)| i)

@@ -112,10 +112,10 @@ impl SpecialTokens {
                 }
             }
             // transformers writes a huge sentinel (1e30) when there is no limit.
-            if let Some(n) = v.get("model_max_length").and_then(|n| n.as_f64()) {
-                if n >= 1.0 && n < 1e9 {
-                    t.model_max_length = Some(n as usize);
-                }
+            if let Some(n) = v.get("model_max_length").and_then(|n| n.as_f64())
+                && (1.0..1e9).contains(&n)
+            {
+                t.model_max_length = Some(n as usize);
             }
         }
         Ok(t)

@@ -420,10 +420,10 @@ impl Sam2Config {
                 format!("prompt encoder ({}) and mask decoder ({}) must be as wide as the FPN ({c})", pe.hidden_size, md.hidden_size),
             );
         }
-        if c % 8 != 0 || c < 8 {
+        if !c.is_multiple_of(8) || c < 8 {
             return err("vision_config.fpn_hidden_size", format!("must be a positive multiple of 8, found {c}"));
         }
-        if pe.hidden_size % 2 != 0 {
+        if !pe.hidden_size.is_multiple_of(2) {
             return err("prompt_encoder_config.hidden_size", "must be even".into());
         }
         if pe.num_point_embeddings < 4 {
@@ -444,7 +444,7 @@ impl Sam2Config {
             );
         }
         let internal = md.hidden_size / md.attention_downsample_rate.max(1);
-        if md.attention_downsample_rate == 0 || md.num_attention_heads == 0 || internal % md.num_attention_heads != 0 || c % md.num_attention_heads != 0 {
+        if md.attention_downsample_rate == 0 || md.num_attention_heads == 0 || !internal.is_multiple_of(md.num_attention_heads) || !c.is_multiple_of(md.num_attention_heads) {
             return err(
                 "mask_decoder_config.num_attention_heads",
                 format!("{} heads do not divide the attention widths {c} and {internal}", md.num_attention_heads),

@@ -329,7 +329,7 @@ impl Hiera {
         }
         let c = self.config.hidden_size;
         let w0 = self.config.window_size_per_stage[0];
-        if h % w0 != 0 || w % w0 != 0 {
+        if !h.is_multiple_of(w0) || !w.is_multiple_of(w0) {
             return Err(Error::Input(format!(
                 "sam2: the {h}x{w} patch grid is not a multiple of the {w0}x{w0} window position embedding \
                  (transformers cannot tile it); choose an input size whose patch grid is"

@@ -115,7 +115,7 @@ impl Sam2Model {
 
     /// Model + post-processing on pre-processed `pixel_values` `[3, S, S]` of an image of `(h, w)`.
     fn segment_pixels(&self, pixel_values: Vec<f32>, (h, w): (usize, usize), boxes: &[f32]) -> Result<ImageMasks> {
-        if boxes.is_empty() || boxes.len() % 4 != 0 {
+        if boxes.is_empty() || !boxes.len().is_multiple_of(4) {
             return Err(Error::Input(format!("sam2: {} box coordinates; expected a positive multiple of 4", boxes.len())));
         }
         if h == 0 || w == 0 {

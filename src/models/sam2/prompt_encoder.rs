@@ -146,7 +146,7 @@ impl PromptEncoder {
     /// input size, Fourier-encoded, plus `point_embed[2]` / `[3]`), then `not_a_point`.
     pub fn embed_boxes(&self, boxes: &[f32]) -> Result<Vec<f32>> {
         let c = self.hidden;
-        if boxes.len() % 4 != 0 {
+        if !boxes.len().is_multiple_of(4) {
             return Err(Error::Input(format!("sam2: {} box coordinates is not a multiple of 4", boxes.len())));
         }
         if let Some(v) = boxes.iter().find(|v| !v.is_finite()) {

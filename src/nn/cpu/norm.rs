@@ -11,7 +11,7 @@ use rayon::prelude::*;
 /// `|mean| >> std`).
 /// Every element of `out` is written.
 pub fn layer_norm(x: &[f32], d: usize, weight: &[f32], bias: &[f32], eps: f32, out: &mut [MaybeUninit<f32>]) {
-    assert!(d > 0 && x.len() % d == 0 && out.len() == x.len(), "layer_norm: {} values, rows of {d}, out {}", x.len(), out.len());
+    assert!(d > 0 && x.len().is_multiple_of(d) && out.len() == x.len(), "layer_norm: {} values, rows of {d}, out {}", x.len(), out.len());
     assert!(weight.len() == d && bias.len() == d, "layer_norm: weight {} / bias {} for rows of {d}", weight.len(), bias.len());
     let rows = x.len() / d;
     // About 64 KiB of input per task.
