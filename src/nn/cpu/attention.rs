@@ -192,22 +192,21 @@ fn head(
     // Values transposed, as A panels [nk][MR]: O^T = V^T . P^T reduces over keys.
     sc.v_panels.resize(vp * nk * MR);
     let vpan = sc.v_panels.as_mut_slice();
-    let whole = hd / MR;
     for key in 0..nk {
         let src = &v.data[v.at(b, h, key)..][..hd];
-        // Whole panels as fixed-size copies (inline moves; a copy of a run-time length
-        // calls memmove, 12 % of the time of SAM2's 64-token windows).
-        for (p, part) in src.chunks_exact(MR).enumerate() {
+        for (p, part) in src.chunks(MR).enumerate() {
             let dst: &mut [f32; MR] = (&mut vpan[(p * nk + key) * MR..][..MR]).try_into().unwrap();
-            *dst = part.try_into().unwrap();
-        }
-        if whole < vp {
-            let dst = &mut vpan[(whole * nk + key) * MR..][..MR];
-            let w = hd - whole * MR;
-            for (d, s) in dst.iter_mut().zip(&src[whole * MR..]) {
-                *d = *s;
+            match part.try_into() {
+                // A fixed-size copy (inline moves; one of a run-time length calls memmove,
+                // 12 % of the time of SAM2's 64-token windows).
+                Ok(whole) => *dst = whole,
+                // The last, partial panel element by element (also no memmove), zero-padded.
+                Err(_) => {
+                    for (i, d) in dst.iter_mut().enumerate() {
+                        *d = part.get(i).copied().unwrap_or(0.0);
+                    }
+                }
             }
-            dst[w..].fill(0.0);
         }
     }
     sc.q_t.resize(hd * NR);
@@ -248,6 +247,9 @@ fn head(
             column_max(st, &mut max);
             // A query that has seen no visible key subtracts 0: its exps are exactly 0.
             let shift = max.map(|m| if m == f32::NEG_INFINITY { 0.0 } else { m });
+            // Each chunk's sums apart, then added to the rescaled total (as PyTorch's flash
+            // attention does): blocked summation, and measurably nearer PyTorch than adding
+            // every exp into the running total (full-size OWLv2 logits 2.0e-6 vs 2.3e-6).
             let mut chunk_sums = [0.0f32; NR];
             exp_columns(st, &shift, &mut chunk_sums);
             let first = k0 == 0;
