@@ -293,7 +293,7 @@ pub mod avx2 {
     /// (the same ~1-2 ulp) behind a cheaper range reduction, which only holds for
     /// `n = round(x log2 e)` in -126..=0: `n` from one FMA against 1.5 * 2^23 (the sum's
     /// low mantissa bits are `n`), `2^n` as one shift of those bits into the exponent
-    /// field, one multiply. 17 operations instead of 23. Below `EXP_LO` (and -inf,
+    /// field, one multiply. 18 vector operations instead of 25. Below `EXP_LO` (and -inf,
     /// a hidden key) 0; NaN stays NaN.
     ///
     /// # Safety
