@@ -21,11 +21,12 @@ use std::sync::Mutex;
 use burn::tensor::module::conv2d;
 use burn::tensor::ops::ConvOptions;
 use burn::tensor::{Device, Tensor};
+use rayon::prelude::*;
 
 use crate::checkpoint::{Weights, to_device};
 use crate::error::{Error, Result};
 use crate::nn::attention::{Operand, multi_head};
-use crate::nn::{Activation, LayerNorm, Linear};
+use crate::nn::{Activation, LayerNorm, Linear, cpu};
 
 use super::config::HieraConfig;
 use super::two_way::{FeedForward, linear_shapes, norm_shapes};
@@ -86,16 +87,46 @@ pub fn bicubic_resize(data: &[f32], channels: usize, in_hw: (usize, usize), out_
     out
 }
 
-/// Max pooling with kernel = stride = `(qh, qw)`, floor mode, on `[B, H, W, C]`.
-fn pool(x: Tensor<4>, (qh, qw): (usize, usize)) -> Tensor<4> {
+/// Max pooling with kernel = stride = `(qh, qw)`, floor mode, of channels `c0..c0 + d` of
+/// `x` `[B, H, W, C]` (so q is pooled straight out of the fused qkv); NaN propagates, as in
+/// PyTorch's `max_pool2d`.
+fn pool(x: Tensor<4>, (c0, d): (usize, usize), (qh, qw): (usize, usize)) -> Tensor<4> {
     let [b, h, w, c] = x.dims();
     let (oh, ow) = (h / qh, w / qw);
-    x.narrow(1, 0, oh * qh)
+    if cpu::serves(&x.device()) {
+        // One pass over the rows in place: burn-flex's max along a middle axis is a scalar
+        // loop with strided reads (2.5 % of SAM2's image encoder).
+        let x = cpu::View::of(x);
+        let src = x.data();
+        let mut out = vec![0.0f32; b * oh * ow * d];
+        out.par_chunks_mut(ow * d).enumerate().for_each(|(row, out)| {
+            let (bi, oy) = (row / oh, row % oh);
+            for (ox, dst) in out.chunks_exact_mut(d).enumerate() {
+                for qy in 0..qh {
+                    for qx in 0..qw {
+                        let pixel = (bi * h + oy * qh + qy) * w + ox * qw + qx;
+                        let v = &src[pixel * c + c0..][..d];
+                        if qy == 0 && qx == 0 {
+                            dst.copy_from_slice(v);
+                        } else {
+                            // A select, not a branch with a store: it vectorises.
+                            for (m, &v) in dst.iter_mut().zip(v) {
+                                *m = if v > *m || v.is_nan() { v } else { *m };
+                            }
+                        }
+                    }
+                }
+            }
+        });
+        return cpu::tensor(out, [b, oh, ow, d]);
+    }
+    x.narrow(3, c0, d)
+        .narrow(1, 0, oh * qh)
         .narrow(2, 0, ow * qw)
-        .reshape([b, oh, qh, ow, qw, c])
+        .reshape([b, oh, qh, ow, qw, d])
         .max_dim(4)
         .max_dim(2)
-        .reshape([b, oh, ow, c])
+        .reshape([b, oh, ow, d])
 }
 
 /// Zero padding at the bottom and right of `[B, H, W, C]`.
@@ -150,7 +181,7 @@ impl MultiScaleAttention {
         let qkv = self.qkv.forward(x);
         let (q, h2, w2) = match self.query_stride {
             Some(qs) => {
-                let q = pool(qkv.clone().narrow(3, 0, d), qs);
+                let q = pool(qkv.clone(), (0, d), qs);
                 let [_, h2, w2, _] = q.dims();
                 (Operand::whole(q.reshape([b, h2 * w2, d])), h2, w2)
             }
@@ -205,7 +236,7 @@ impl Block {
             Some(p) => {
                 let r = p.forward(h.clone());
                 match self.query_stride {
-                    Some(qs) => pool(r, qs),
+                    Some(qs) => pool(r, (0, self.attn.dim_out), qs),
                     None => r,
                 }
             }
@@ -372,5 +403,46 @@ impl Hiera {
             }
         }
         Ok(stages)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::checkpoint::to_host;
+
+    /// `pool` against its definition on every device compiled in: floor mode (odd sizes),
+    /// a channel range inside a wider row (q out of the fused qkv), NaN propagating.
+    #[test]
+    fn pool_is_max_pooling_of_the_channel_range() {
+        let (b, h, w, c, c0, d, qs) = (2, 5, 7, 9, 3, 4, (2, 2));
+        let mut x: Vec<f32> = (0..b * h * w * c).map(|i| ((i * 37) % 101) as f32 - 50.0).collect();
+        x[((h + 2) * w + 3) * c + c0 + 1] = f32::NAN; // batch 1, row 2, column 3: window (1, 1)
+        let (oh, ow) = (h / qs.0, w / qs.1);
+        let mut want = vec![f32::NEG_INFINITY; b * oh * ow * d];
+        for bi in 0..b {
+            for y in 0..oh * qs.0 {
+                for xx in 0..ow * qs.1 {
+                    for ch in 0..d {
+                        let v = x[((bi * h + y) * w + xx) * c + c0 + ch];
+                        let m = &mut want[((bi * oh + y / qs.0) * ow + xx / qs.1) * d + ch];
+                        *m = if m.is_nan() || v.is_nan() { f32::NAN } else { m.max(v) };
+                    }
+                }
+            }
+        }
+        #[allow(unused_mut)]
+        let mut devices = vec![Device::flex()];
+        #[cfg(feature = "ndarray")]
+        devices.push(crate::device::ndarray());
+        for device in devices {
+            let got = pool(to_device(x.clone(), [b, h, w, c], &device), (c0, d), qs);
+            assert_eq!(got.dims(), [b, oh, ow, d]);
+            let got = to_host(got).unwrap().to_f32().unwrap();
+            for (i, (g, e)) in got.iter().zip(&want).enumerate() {
+                assert!(g == e || (g.is_nan() && e.is_nan()), "{device:?} [{i}]: {g} vs {e}");
+            }
+            assert!(got.iter().any(|v| v.is_nan()), "{device:?}: the NaN was dropped");
+        }
     }
 }
