@@ -293,6 +293,8 @@ fn run(cli: Cli) -> lastmeter::Result<()> {
             }
             println!("{json}");
             match tol {
+                // Not `worst > tol`: a NaN error must fail too.
+                #[allow(clippy::neg_cmp_op_on_partial_ord)]
                 Some(tol) if !(worst <= tol) => Err(lastmeter::Error::Input(format!("{}: max relative error {worst:e} > {tol:e}", got.display()))),
                 _ => Ok(()),
             }

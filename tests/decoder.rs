@@ -42,12 +42,12 @@ fn materialise_seeded(spec: &Value, dir: &Path) -> (PathBuf, PathBuf) {
         for row in 0..b {
             let keep: Vec<usize> = e["keep"][key][row].as_array().unwrap().iter().map(|v| v.as_u64().unwrap() as usize).collect();
             let (y1, y2, x1, x2) = (keep[0], keep[1], keep[2], keep[3]);
-            for ch in 0..c {
+            for (ch, off) in offset.iter().enumerate() {
                 for y in 0..16 {
                     for x in 0..16 {
                         let i = row * n + ch * 256 + y * 16 + x;
                         let inside = (y1..y2).contains(&y) && (x1..x2).contains(&x);
-                        v[i] = (v[i] + offset[ch]) * if inside { 1.0 } else { 0.0 };
+                        v[i] = (v[i] + off) * if inside { 1.0 } else { 0.0 };
                         if zero_rows.contains(&row) {
                             v[i] = 0.0;
                         }

@@ -415,10 +415,10 @@ fn postprocess_parity() {
         let prev: [f32; 4] = floats(&c["previous"]).try_into().unwrap();
         let best_prev = processing::choose(&hf, &kept, Some(&prev));
         assert_eq!(best_prev, c["best_with_previous"].as_u64().map(|v| v as usize), "{label}: best with previous");
-        if best.is_some() {
+        if let Some(best) = best {
             chosen += 1;
             let whole = processing::best_box(&logits, &boxes, q, size, thr, None).unwrap().unwrap();
-            assert_eq!(whole.index, dets[best.unwrap()].index);
+            assert_eq!(whole.index, dets[best].index);
         }
         if exp_kept.len() < exp_scores.len() {
             filtered += 1;

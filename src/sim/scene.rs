@@ -309,12 +309,15 @@ fn rgb(c: [u8; 3]) -> [f32; 3] {
     [f32::from(c[0]) / 255.0, f32::from(c[1]) / 255.0, f32::from(c[2]) / 255.0]
 }
 
+/// A mesh triangle: its vertices and their texture coordinates.
+pub type MeshTriangle = ([[f64; 3]; 3], [[f32; 2]; 3]);
+
 /// A mesh in its own frame: triangles with texture coordinates and a part index
 /// (builtin meshes colour legs darker than the seat).
 #[derive(Debug, Clone, Default)]
 pub struct Mesh {
     /// Triangles: vertices and texture coordinates.
-    pub tris: Vec<([[f64; 3]; 3], [[f32; 2]; 3])>,
+    pub tris: Vec<MeshTriangle>,
     /// Per triangle: 0 main, 1 secondary part (drawn at 60% brightness).
     pub part: Vec<u8>,
 }
@@ -533,6 +536,8 @@ impl Scene {
                     Mesh::parse_obj(&p, &text, y_up)?
                 }
             };
+            // Not `<= 0.0`: a NaN scale must fail too.
+            #[allow(clippy::neg_cmp_op_on_partial_ord)]
             if o.scale.iter().any(|s| !(*s > 0.0)) {
                 return Err(bad(&field, format!("scale {:?} must be positive", o.scale)));
             }

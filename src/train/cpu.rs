@@ -224,6 +224,9 @@ thread_local! {
     static SCRATCH: std::cell::Cell<Vec<f32>> = const { std::cell::Cell::new(Vec::new()) };
 }
 
+/// One layer's Adam moments: the weight's first and second, then the bias's.
+type AdamMoments<'a> = (&'a mut [f32], &'a mut [f32], &'a mut [f32], &'a mut [f32]);
+
 /// The gradient of one linear layer's weight `dW = Xᵀ dY` (`X` `[b, d_in]`,
 /// `dY` `[b, d_out]`) and bias `Σ_b dY`, handed to `sink` block of rows by block.
 #[allow(clippy::too_many_arguments)]
@@ -235,7 +238,7 @@ fn weight_grad(
     d_out: usize,
     w: &mut [f32],
     bias: &mut [f32],
-    state: Option<(&mut [f32], &mut [f32], &mut [f32], &mut [f32])>,
+    state: Option<AdamMoments>,
     sink: &mut Sink,
 ) {
     let mut db = vec![0.0f32; d_out];

@@ -106,8 +106,11 @@ fn label(v: f64) -> String {
     if v != 0.0 && (v.abs() < 0.01 || v.abs() >= 1e5) { format!("{v:.1e}") } else if v.abs() < 10.0 { format!("{v:.3}") } else { format!("{v:.1}") }
 }
 
+/// A curve: its (epoch, value) points, colour and legend.
+type Series<'a> = (&'a [(f64, f64)], Rgb<u8>, &'a str);
+
 /// One panel: series of (epoch, value) points in `[top, top + height)`.
-fn panel(img: &mut RgbImage, top: i64, height: i64, title: &str, series: &[(&[(f64, f64)], Rgb<u8>, &str)], max_epoch: f64) {
+fn panel(img: &mut RgbImage, top: i64, height: i64, title: &str, series: &[Series], max_epoch: f64) {
     let (left, right) = (110i64, W as i64 - 30);
     let (y0, y1) = (top + 30, top + height - 40);
     let values = series.iter().flat_map(|(s, _, _)| s.iter().map(|p| p.1));

@@ -26,6 +26,8 @@ pub fn cases(model: &str) -> Vec<PathBuf> {
 
 /// The CPU and GPU devices compiled into this test build, with their parity bars
 /// relative to the CPU bar `cpu_tol` (wgpu gets 10x, as the issues set it).
+// One push per compiled-in backend (each cfg'd), so no `vec![...]`.
+#[allow(clippy::vec_init_then_push)]
 pub fn devices(cpu_tol: f32) -> Vec<(&'static str, Device, f32)> {
     let mut v = Vec::new();
     #[cfg(feature = "flex")]

@@ -178,6 +178,8 @@ impl MaskDecoder {
     /// `image` `[B, h, w, C]` (with `no_memory_embedding`), `image_pe` `[1, h*w, C]`,
     /// `sparse` `[B*n, S, C]`, `dense` `[C]` (the no-mask embedding), `feat_s0`
     /// `[B, 4h, 4w, C/8]`, `feat_s1` `[B, 2h, 2w, C/4]`.
+    // The arguments of transformers' `Sam2MaskDecoder.forward`, one for one.
+    #[allow(clippy::too_many_arguments)]
     pub fn forward(
         &self,
         image: &Tensor<4>,

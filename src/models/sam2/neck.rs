@@ -20,6 +20,8 @@ use crate::nn::Linear;
 use super::config::VisionConfig;
 
 /// A lateral convolution: a channel matmul when it is 1x1 (the configs in use), else a conv.
+// Four per model, built once: the variants' sizes do not matter.
+#[allow(clippy::large_enum_variant)]
 #[derive(Debug)]
 enum Lateral {
     Pointwise(Linear),

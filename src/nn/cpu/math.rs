@@ -406,7 +406,7 @@ pub mod avx2 {
     /// A `maskload`/`maskstore` mask of the first `n` (<= 8) lanes.
     ///
     /// # Safety
-    /// The CPU must have AVX2 and FMA (the compiler checks it where the caller has the features).
+    /// The CPU must have AVX2 (the compiler checks it where the caller has the features).
     #[inline]
     #[target_feature(enable = "avx2")]
     pub fn tail_mask(n: usize) -> __m256i {
