@@ -3,7 +3,8 @@
 
     python3 tools/gpu_report.py OUT [--cpu-bench cpu.jsonl]
 
-OUT is what gpu_check.sh wrote (env.txt, devices.jsonl, parity.jsonl, step/, bench.jsonl).
+OUT is what gpu_check.sh wrote (env.txt, devices.jsonl, parity.jsonl, bench.jsonl, log.txt and
+details.tar.gz, which holds step/ and logs/; a step/ folder beside them is read instead).
 --cpu-bench adds a column from `lastmeter bench ... --device cpu` lines taken on another
 machine (say which in the note). Checks the end-to-end steps against PyTorch's decisions in
 tests/fixtures/e2e/cases.json with the bars of tests/half.rs: action, classes, aux stop and stop
@@ -15,6 +16,8 @@ import argparse
 import json
 import struct
 import sys
+import tarfile
+import tempfile
 import zlib
 from pathlib import Path
 
@@ -144,7 +147,15 @@ def main():
         md.append("")
 
     cases = {c["name"]: c for c in json.loads((E2E / "cases.json").read_text())}
-    steps = sorted((out / "step").glob("*/step.json")) if (out / "step").exists() else []
+    step_root = out
+    if not (out / "step").exists() and (out / "details.tar.gz").exists():
+        unpacked = tempfile.TemporaryDirectory()
+        step_root = Path(unpacked.name)
+        with tarfile.open(out / "details.tar.gz") as t:
+            members = [m for m in t.getmembers() if m.name.startswith("step/") and ".." not in m.name]
+            safe = {"filter": "data"} if hasattr(tarfile, "data_filter") else {}
+            t.extractall(step_root, members=members, **safe)
+    steps = sorted((step_root / "step").glob("*/step.json")) if (step_root / "step").exists() else []
     if steps:
         md.append("| e2e case | device | precision | decisions | box px | goal box px | mask IoU cur/goal | logits max abs diff |")
         md.append("|---|---|---|---|---|---|---|---|")
