@@ -348,6 +348,14 @@ impl Weights {
     pub fn finish(self) -> Result<()> {
         self.file.finish()
     }
+
+    /// A model built by `load` from these weights, which must then all be used: a tensor left
+    /// over means the config and the checkpoint disagree (the error of [`Weights::finish`]).
+    pub fn build<M>(mut self, load: impl FnOnce(&mut Self) -> Result<M>) -> Result<M> {
+        let model = load(&mut self)?;
+        self.finish()?;
+        Ok(model)
+    }
 }
 
 /// A checkpoint directory as `save_pretrained` writes it.
@@ -380,6 +388,14 @@ impl Checkpoint {
     /// The config parsed into a typed struct.
     pub fn config<T: DeserializeOwned>(&self) -> Result<T> {
         serde_json::from_value(self.config.clone()).map_err(|e| Error::Json { path: self.config_path.clone(), source: e })
+    }
+
+    /// The config parsed into its typed struct and checked by `validate` (the config type's
+    /// own `validate`, which names `config.json` in its errors).
+    pub fn validated_config<T: DeserializeOwned>(&self, validate: impl FnOnce(&T, &Path) -> Result<()>) -> Result<T> {
+        let config: T = self.config()?;
+        validate(&config, &self.config_path)?;
+        Ok(config)
     }
 
     /// Reads `model.safetensors` for loading onto `device`.

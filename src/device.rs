@@ -70,10 +70,11 @@ pub fn parse(name: &str) -> Result<Device> {
         "ndarray" => Ok(ndarray()),
         #[cfg(feature = "wgpu")]
         "wgpu" => match wgpu_adapters() {
-            adapters if adapters.is_empty() => Err(Error::Backend(format!(
+            adapters if adapters.is_empty() => Err(Error::Backend(
                 "--device wgpu: no wgpu adapter on this machine (no Vulkan or OpenGL driver answered; \
                  install one, e.g. Mesa's lavapipe `mesa-vulkan-drivers`, or use --device cpu)"
-            ))),
+                    .into(),
+            )),
             _ => Ok(Device::wgpu(burn::tensor::DeviceKind::DefaultDevice)),
         },
         #[cfg(feature = "vulkan")]

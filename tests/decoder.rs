@@ -8,7 +8,7 @@ use std::path::{Path, PathBuf};
 
 use burn::tensor::{Device, Distribution, Tensor, TensorData};
 use lastmeter::checkpoint::{HostData, HostTensor, TensorFile, random_file, write_safetensors};
-use lastmeter::infer::{self, ModelKind};
+use lastmeter::infer::ModelKind;
 use lastmeter::models::decoder::{DecoderConfig, ScoreDecoder, adaptive_avg_pool2d, adaptive_pool_matrix, random_checkpoint};
 use serde_json::Value;
 
@@ -74,12 +74,7 @@ fn parity_on(name: &str, device: &Device, tol: f32) {
             Some(spec) => materialise_seeded(spec, tmp.path()),
             None => (case.join("checkpoint"), case.join("inputs.safetensors")),
         };
-        let out = tmp.path().join("out.safetensors");
-        infer::run(ModelKind::Decoder, &ckpt, &inputs, &out, device).unwrap_or_else(|e| panic!("{}: {e}", case.display()));
-        for (key, err) in common::compare_files(&out, &case.join("expected.safetensors")) {
-            eprintln!("parity {name} {} {key}: max rel err {err:.3e}", case.file_name().unwrap().to_string_lossy());
-            assert!(err <= tol, "{name} {}: {key} rel err {err:e} > {tol:e}", case.display());
-        }
+        let out = common::infer_parity(ModelKind::Decoder, &case, (&ckpt, &inputs), tmp.path(), (name, device, tol), |_, g, e| common::rel_err(g, e));
         // Rows with zero boxes and zero embeddings: finite logits and an all-zero score matrix.
         let mut got = TensorFile::open(&out).unwrap();
         let score = got.take("score_matrix", &[]).unwrap();

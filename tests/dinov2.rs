@@ -3,19 +3,12 @@
 use crate::common;
 
 use burn::tensor::{Device, Distribution, Tensor};
-use lastmeter::infer::{self, ModelKind};
+use lastmeter::infer::ModelKind;
 use lastmeter::models::dinov2::{Dinov2Config, Dinov2Model};
 
 fn parity_on(name: &str, device: &Device, tol: f32) {
     for case in common::cases("dinov2") {
-        let dir = common::tempdir();
-        let out = dir.path().join("out.safetensors");
-        infer::run(ModelKind::Dinov2, &case.join("checkpoint"), &case.join("inputs.safetensors"), &out, device)
-            .unwrap_or_else(|e| panic!("{}: {e}", case.display()));
-        for (key, err) in common::compare_files(&out, &case.join("expected.safetensors")) {
-            eprintln!("parity {name} {} {key}: max rel err {err:.3e}", case.file_name().unwrap().to_string_lossy());
-            assert!(err <= tol, "{name} {}: {key} rel err {err:e} > {tol:e}", case.display());
-        }
+        common::infer_case_parity(ModelKind::Dinov2, &case, name, device, tol);
     }
 }
 
@@ -57,17 +50,5 @@ fn vit_large_shapes() {
 /// `tools/make_fixtures.py --full DIR` (1.2 GB; not in CI).
 #[test]
 fn parity_full_size() {
-    let Some(dir) = std::env::var_os("LASTMETER_DINOV2_FULL") else {
-        eprintln!("LASTMETER_DINOV2_FULL not set: full-size parity skipped");
-        return;
-    };
-    let dir = std::path::PathBuf::from(dir);
-    let tmp = common::tempdir();
-    let out = tmp.path().join("out.safetensors");
-    let device = lastmeter::device::parse("cpu").unwrap();
-    infer::run(ModelKind::Dinov2, &dir.join("checkpoint"), &dir.join("inputs.safetensors"), &out, &device).unwrap();
-    for (key, err) in common::compare_files(&out, &dir.join("expected.safetensors")) {
-        eprintln!("full-size parity {key}: {err:.3e}");
-        assert!(err <= 1e-4, "{key}: {err:e}");
-    }
+    common::full_size_parity("LASTMETER_DINOV2_FULL", ModelKind::Dinov2, 1e-4, |_, g, e| common::rel_err(g, e));
 }

@@ -43,13 +43,8 @@ fn parity_on(name: &str, device: &Device, tol: f32) {
     assert!(cases.len() >= 3, "expected the three committed detector cases");
     for case in cases {
         let dir = common::tempdir();
-        let out = dir.path().join("out.safetensors");
-        infer::run(ModelKind::Owlv2, &case.join("checkpoint"), &case.join("inputs.safetensors"), &out, device)
-            .unwrap_or_else(|e| panic!("{}: {e}", case.display()));
-        for (key, err) in compare(&out, &case.join("expected.safetensors")) {
-            eprintln!("parity {name} {} {key}: max rel err {err:.3e}", case.file_name().unwrap().to_string_lossy());
-            assert!(err <= tol, "{name} {}: {key} rel err {err:e} > {tol:e}", case.display());
-        }
+        let (ckpt, inputs) = (case.join("checkpoint"), case.join("inputs.safetensors"));
+        common::infer_parity(ModelKind::Owlv2, &case, (&ckpt, &inputs), dir.path(), (name, device, tol), masked_rel_err);
     }
 }
 
@@ -456,17 +451,5 @@ fn base_patch16_shapes() {
 /// `tools/make_fixtures.py --model owlv2 --full DIR` (not in CI).
 #[test]
 fn parity_full_size() {
-    let Some(dir) = std::env::var_os("LASTMETER_OWLV2_FULL") else {
-        eprintln!("LASTMETER_OWLV2_FULL not set: full-size parity skipped");
-        return;
-    };
-    let dir = PathBuf::from(dir);
-    let tmp = common::tempdir();
-    let out = tmp.path().join("out.safetensors");
-    let device = lastmeter::device::parse("cpu").unwrap();
-    infer::run(ModelKind::Owlv2, &dir.join("checkpoint"), &dir.join("inputs.safetensors"), &out, &device).unwrap();
-    for (key, err) in compare(&out, &dir.join("expected.safetensors")) {
-        eprintln!("full-size parity {key}: {err:.3e}");
-        assert!(err <= 1e-3, "{key}: {err:e}");
-    }
+    common::full_size_parity("LASTMETER_OWLV2_FULL", ModelKind::Owlv2, 1e-3, masked_rel_err);
 }

@@ -7,7 +7,7 @@ use std::path::{Path, PathBuf};
 
 use burn::tensor::{Device, Distribution, Tensor};
 use lastmeter::checkpoint::{HostTensor, TensorFile, to_device, to_host};
-use lastmeter::infer::{self, ModelKind};
+use lastmeter::infer::ModelKind;
 use lastmeter::models::sam2::processing::{postprocess_masks, preprocess, resize_u8_bilinear_aa, scale_boxes};
 use lastmeter::models::sam2::{Sam2Config, Sam2Model};
 
@@ -24,14 +24,7 @@ fn parity_on(backend: &str, device: &Device, tol: f32) {
     let cases = model_cases();
     assert!(cases.len() >= 2, "expected at least two model fixtures");
     for case in cases {
-        let dir = common::tempdir();
-        let out = dir.path().join("out.safetensors");
-        infer::run(ModelKind::Sam2, &case.join("checkpoint"), &case.join("inputs.safetensors"), &out, device)
-            .unwrap_or_else(|e| panic!("{}: {e}", case.display()));
-        for (key, err) in common::compare_files(&out, &case.join("expected.safetensors")) {
-            eprintln!("parity {backend} {} {key}: max rel err {err:.3e}", name(&case));
-            assert!(err <= tol, "{backend} {}: {key} rel err {err:e} > {tol:e}", case.display());
-        }
+        common::infer_case_parity(ModelKind::Sam2, &case, backend, device, tol);
     }
 }
 
@@ -344,17 +337,5 @@ fn hiera_large_shapes() {
 /// (0.9 GB; not in CI).
 #[test]
 fn parity_full_size() {
-    let Some(dir) = std::env::var_os("LASTMETER_SAM2_FULL") else {
-        eprintln!("LASTMETER_SAM2_FULL not set: full-size parity skipped");
-        return;
-    };
-    let dir = PathBuf::from(dir);
-    let tmp = common::tempdir();
-    let out = tmp.path().join("out.safetensors");
-    let device = lastmeter::device::parse("cpu").unwrap();
-    infer::run(ModelKind::Sam2, &dir.join("checkpoint"), &dir.join("inputs.safetensors"), &out, &device).unwrap();
-    for (key, err) in common::compare_files(&out, &dir.join("expected.safetensors")) {
-        eprintln!("full-size parity {key}: {err:.3e}");
-        assert!(err <= 1e-3, "{key}: {err:e}");
-    }
+    common::full_size_parity("LASTMETER_SAM2_FULL", ModelKind::Sam2, 1e-3, |_, g, e| common::rel_err(g, e));
 }

@@ -127,12 +127,8 @@ impl ScoreDecoder {
     /// Loads a checkpoint directory (`config.json` + `model.safetensors`).
     pub fn from_checkpoint(dir: impl AsRef<std::path::Path>, device: &Device) -> Result<Self> {
         let ckpt = Checkpoint::open(dir)?;
-        let config: DecoderConfig = ckpt.config()?;
-        config.validate(&ckpt.config_path)?;
-        let mut w = ckpt.weights(device)?;
-        let model = Self::load(&mut w, config)?;
-        w.finish()?;
-        Ok(model)
+        let config = ckpt.validated_config(DecoderConfig::validate)?;
+        ckpt.weights(device)?.build(|w| Self::load(w, config))
     }
 
     /// Loads from weights with the PyTorch state-dict names; the caller calls [`Weights::finish`].
@@ -153,10 +149,7 @@ impl ScoreDecoder {
 
     /// A decoder with seeded random weights ([`random_checkpoint`]; shape tests and benchmarks).
     pub fn random(config: DecoderConfig, seed: u64, device: &Device) -> Result<Self> {
-        let mut w = Weights::new(random_checkpoint(&config, seed), device);
-        let model = Self::load(&mut w, config)?;
-        w.finish()?;
-        Ok(model)
+        Weights::new(random_checkpoint(&config, seed), device).build(|w| Self::load(w, config))
     }
 
     /// Checks the four input shapes: boxes `[B, 4]`, embeddings `[B, embed_dim, H, W]`
@@ -286,8 +279,7 @@ pub const INPUTS: [&str; 4] = ["current_boxes", "current_embeddings", "goal_boxe
 pub fn infer(checkpoint: &std::path::Path, mut inputs: TensorFile, device: &Device) -> Result<Vec<(String, HostTensor)>> {
     use crate::infer::take_f32;
     let ckpt = Checkpoint::open(checkpoint)?;
-    let config: DecoderConfig = ckpt.config()?;
-    config.validate(&ckpt.config_path)?;
+    let config = ckpt.validated_config(DecoderConfig::validate)?;
     let c = config.embed_dim;
     // The pipeline pools object embeddings to 16 x 16 (SPEC.md §2 step 5); INTERFACES.md fixes that size here.
     let cur_e = take_f32(&mut inputs, "current_embeddings", |s| match *s {
@@ -302,9 +294,7 @@ pub fn infer(checkpoint: &std::path::Path, mut inputs: TensorFile, device: &Devi
     let cur_b = take_f32(&mut inputs, "current_boxes", box_check)?;
     let goal_b = take_f32(&mut inputs, "goal_boxes", box_check)?;
     crate::infer::finish_inputs(inputs, &INPUTS)?;
-    let mut w = ckpt.weights(device)?;
-    let model = ScoreDecoder::load(&mut w, config)?;
-    w.finish()?;
+    let model = ckpt.weights(device)?.build(|w| ScoreDecoder::load(w, config))?;
     let emb = |t: HostTensor| to_device(t.to_f32().expect("checked F32"), [b, c, 16, 16], device);
     let boxes = |t: HostTensor| boxes_to_device(t.to_f32().expect("checked F32"), b, device);
     let out = model.forward(boxes(cur_b), emb(cur_e), boxes(goal_b), emb(goal_e))?;

@@ -294,12 +294,8 @@ impl Dinov2Model {
     /// Loads a checkpoint directory (`config.json` + `model.safetensors`).
     pub fn from_checkpoint(dir: impl AsRef<std::path::Path>, device: &Device) -> Result<Self> {
         let ckpt = Checkpoint::open(dir)?;
-        let config: Dinov2Config = ckpt.config()?;
-        config.validate(&ckpt.config_path)?;
-        let mut w = ckpt.weights(device)?;
-        let model = Self::load(&mut w, config)?;
-        w.finish()?;
-        Ok(model)
+        let config = ckpt.validated_config(Dinov2Config::validate)?;
+        ckpt.weights(device)?.build(|w| Self::load(w, config))
     }
 
     /// Loads from weights with hub key names; the caller calls [`Weights::finish`].
@@ -347,10 +343,7 @@ impl Dinov2Model {
 
     /// A model with seeded random weights (shape tests and benchmarks; never for results).
     pub fn random(config: Dinov2Config, seed: u64, device: &Device) -> Result<Self> {
-        let mut w = Weights::new(random_checkpoint(&config, seed), device);
-        let model = Self::load(&mut w, config)?;
-        w.finish()?;
-        Ok(model)
+        Weights::new(random_checkpoint(&config, seed), device).build(|w| Self::load(w, config))
     }
 
     /// The device it runs on.
@@ -497,8 +490,7 @@ pub fn random_checkpoint(cfg: &Dinov2Config, seed: u64) -> crate::checkpoint::Te
 pub fn infer(checkpoint: &std::path::Path, mut inputs: crate::checkpoint::TensorFile, device: &Device) -> Result<Vec<(String, crate::checkpoint::HostTensor)>> {
     use crate::infer::take_f32;
     let ckpt = Checkpoint::open(checkpoint)?;
-    let config: Dinov2Config = ckpt.config()?;
-    config.validate(&ckpt.config_path)?;
+    let config = ckpt.validated_config(Dinov2Config::validate)?;
     let (ph, pw) = config.patch_size.hw();
     let c = config.num_channels;
     let px = take_f32(&mut inputs, "pixel_values", |s| match *s {
@@ -506,9 +498,7 @@ pub fn infer(checkpoint: &std::path::Path, mut inputs: crate::checkpoint::Tensor
         _ => Err(format!("[B>=1, {c}, H, W] with H a positive multiple of {ph} and W of {pw}")),
     })?;
     crate::infer::finish_inputs(inputs, &["pixel_values"])?;
-    let mut w = ckpt.weights(device)?;
-    let model = Dinov2Model::load(&mut w, config)?;
-    w.finish()?;
+    let model = ckpt.weights(device)?.build(|w| Dinov2Model::load(w, config))?;
     let shape: [usize; 4] = px.shape.clone().try_into().expect("checked 4-D");
     let x = to_device(px.to_f32().expect("checked F32"), shape, device);
     let out = model.forward(x)?;

@@ -96,12 +96,8 @@ impl Params {
     /// Loads a decoder checkpoint directory (`config.json` + `model.safetensors`, ScoreMlp5 names).
     pub fn from_checkpoint(dir: &Path, device: &Device) -> Result<Self> {
         let ckpt = Checkpoint::open(dir)?;
-        let config: DecoderConfig = ckpt.config()?;
-        config.validate(&ckpt.config_path)?;
-        let mut w = ckpt.weights(device)?;
-        let p = Self::from_named(config, device, |name, shape| w.host(name, shape))?;
-        w.finish()?;
-        Ok(p)
+        let config = ckpt.validated_config(DecoderConfig::validate)?;
+        ckpt.weights(device)?.build(|w| Self::from_named(config, device, |name, shape| w.host(name, shape)))
     }
 
     /// From tensors in this layout (a resumed run's state).

@@ -5,6 +5,7 @@ use std::path::{Path, PathBuf};
 
 use burn::tensor::Device;
 use lastmeter::checkpoint::TensorFile;
+use lastmeter::infer::{self, ModelKind};
 
 /// `tests/fixtures/<model>`.
 pub fn fixture_root(model: &str) -> PathBuf {
@@ -85,6 +86,50 @@ pub fn compare_files_by(got: &Path, expected: &Path, err: impl Fn(&str, &[f32], 
     }
     assert!(got.remaining().is_empty(), "unexpected outputs {:?}", got.remaining());
     out
+}
+
+/// One fixture case through `infer` (the library side of `lastmeter infer`): `kind` on `ckpt`
+/// and `inputs`, every output against `case/expected.safetensors` by `err(key, got, expected)`,
+/// each error printed (`parity BACKEND CASE KEY: max rel err E`) and failing above `tol`.
+/// Returns the outputs' file, in `dir`, for a test's further checks.
+pub fn infer_parity(
+    kind: ModelKind,
+    case: &Path,
+    (ckpt, inputs): (&Path, &Path),
+    dir: &Path,
+    (backend, device, tol): (&str, &Device, f32),
+    err: impl Fn(&str, &[f32], &[f32]) -> f32,
+) -> PathBuf {
+    let out = dir.join("out.safetensors");
+    infer::run(kind, ckpt, inputs, &out, device).unwrap_or_else(|e| panic!("{}: {e}", case.display()));
+    let name = case.file_name().unwrap().to_string_lossy();
+    for (key, e) in compare_files_by(&out, &case.join("expected.safetensors"), err) {
+        eprintln!("parity {backend} {name} {key}: max rel err {e:.3e}");
+        assert!(e <= tol, "{backend} {}: {key} rel err {e:e} > {tol:e}", case.display());
+    }
+    out
+}
+
+/// [`infer_parity`] of a case's own `checkpoint/` and `inputs.safetensors`, by [`rel_err`].
+pub fn infer_case_parity(kind: ModelKind, case: &Path, backend: &str, device: &Device, tol: f32) {
+    let dir = tempdir();
+    let inputs = case.join("inputs.safetensors");
+    infer_parity(kind, case, (&case.join("checkpoint"), &inputs), dir.path(), (backend, device, tol), |_, g, e| rel_err(g, e));
+}
+
+/// Full-size parity on the CPU, when the environment variable `var` names a directory that a
+/// fixture script wrote at the model's real size (`checkpoint/`, `inputs.safetensors`,
+/// `expected.safetensors`; too large for the repository, so not in CI); skipped otherwise.
+pub fn full_size_parity(var: &str, kind: ModelKind, tol: f32, err: impl Fn(&str, &[f32], &[f32]) -> f32) {
+    let Some(dir) = std::env::var_os(var) else {
+        eprintln!("{var} not set: full-size parity skipped");
+        return;
+    };
+    let dir = PathBuf::from(dir);
+    let tmp = tempdir();
+    let device = lastmeter::device::parse("cpu").unwrap();
+    let inputs = dir.join("inputs.safetensors");
+    infer_parity(kind, &dir, (&dir.join("checkpoint"), &inputs), tmp.path(), ("full-size cpu", &device, tol), err);
 }
 
 /// Copies the files of `src` (not recursively) into `dst`, creating it.

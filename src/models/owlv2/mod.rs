@@ -88,12 +88,8 @@ impl Owlv2ForObjectDetection {
     /// Loads a checkpoint directory (`config.json` + `model.safetensors`).
     pub fn from_checkpoint(dir: impl AsRef<Path>, device: &Device) -> Result<Self> {
         let ckpt = Checkpoint::open(dir)?;
-        let config: Owlv2Config = ckpt.config()?;
-        config.validate(&ckpt.config_path)?;
-        let mut w = open_weights(&ckpt, device)?;
-        let model = Self::load(&mut w, config)?;
-        w.finish()?;
-        Ok(model)
+        let config = ckpt.validated_config(Owlv2Config::validate)?;
+        open_weights(&ckpt, device)?.build(|w| Self::load(w, config))
     }
 
     /// Loads from weights with hub key names; the caller calls [`Weights::finish`].
@@ -126,10 +122,7 @@ impl Owlv2ForObjectDetection {
 
     /// A model with seeded random weights (shape tests and benchmarks; never for results).
     pub fn random(config: Owlv2Config, seed: u64, device: &Device) -> Result<Self> {
-        let mut w = Weights::new(random_checkpoint(&config, seed), device);
-        let model = Self::load(&mut w, config)?;
-        w.finish()?;
-        Ok(model)
+        Weights::new(random_checkpoint(&config, seed), device).build(|w| Self::load(w, config))
     }
 
     /// The device it runs on.
@@ -219,8 +212,7 @@ pub fn random_checkpoint(cfg: &Owlv2Config, seed: u64) -> TensorFile {
 pub fn infer(checkpoint: &Path, mut inputs: TensorFile, device: &Device) -> Result<Vec<(String, HostTensor)>> {
     use crate::infer::{take_f32, take_i64};
     let ckpt = Checkpoint::open(checkpoint)?;
-    let config: Owlv2Config = ckpt.config()?;
-    config.validate(&ckpt.config_path)?;
+    let config = ckpt.validated_config(Owlv2Config::validate)?;
     let v = &config.vision_config;
     let (c, s) = (v.num_channels, v.image_size);
     let px = take_f32(&mut inputs, "pixel_values", |d| match *d {
@@ -245,9 +237,7 @@ pub fn infer(checkpoint: &Path, mut inputs: TensorFile, device: &Device) -> Resu
     let text = TextInput { input_ids, attention_mask, rows: n, len: l };
     text::check_input(&config.text_config, &text)
         .map_err(|message| Error::Value { path, key: "input_ids".into(), message: format!("expected {message}") })?;
-    let mut w = open_weights(&ckpt, device)?;
-    let model = Owlv2ForObjectDetection::load(&mut w, config)?;
-    w.finish()?;
+    let model = open_weights(&ckpt, device)?.build(|w| Owlv2ForObjectDetection::load(w, config))?;
     let shape: [usize; 4] = px.shape.clone().try_into().expect("checked 4-D");
     let x = to_device(px.to_f32().expect("checked F32"), shape, device);
     let out = model.forward(x, &text)?;

@@ -110,12 +110,8 @@ impl Sam2Model {
     /// Loads a checkpoint directory (`config.json` + `model.safetensors`).
     pub fn from_checkpoint(dir: impl AsRef<Path>, device: &Device) -> Result<Self> {
         let ckpt = Checkpoint::open(dir)?;
-        let config: Sam2Config = ckpt.config()?;
-        config.validate(&ckpt.config_path)?;
-        let mut w = ckpt.weights(device)?;
-        let model = Self::load(&mut w, config)?;
-        w.finish()?;
-        Ok(model)
+        let config = ckpt.validated_config(Sam2Config::validate)?;
+        ckpt.weights(device)?.build(|w| Self::load(w, config))
     }
 
     /// Loads from weights with hub key names (dropping the video-model tensors
@@ -162,10 +158,7 @@ impl Sam2Model {
     /// A model with seeded random weights (shape tests and benchmarks; never for results).
     pub fn random(config: Sam2Config, seed: u64, device: &Device) -> Result<Self> {
         config.validate(Path::new("<random config>"))?;
-        let mut w = Weights::new(random_checkpoint(&config, seed), device);
-        let model = Self::load(&mut w, config)?;
-        w.finish()?;
-        Ok(model)
+        Weights::new(random_checkpoint(&config, seed), device).build(|w| Self::load(w, config))
     }
 
     /// The device it runs on.
@@ -297,8 +290,7 @@ pub fn random_checkpoint(cfg: &Sam2Config, seed: u64) -> TensorFile {
 pub fn infer(checkpoint: &Path, mut inputs: TensorFile, device: &Device) -> Result<Vec<(String, HostTensor)>> {
     use crate::infer::take_f32;
     let ckpt = Checkpoint::open(checkpoint)?;
-    let config: Sam2Config = ckpt.config()?;
-    config.validate(&ckpt.config_path)?;
+    let config = ckpt.validated_config(Sam2Config::validate)?;
     let px = take_f32(&mut inputs, "pixel_values", |s| check_pixel_values(&config, s))?;
     let batch = px.shape[0];
     let boxes = take_f32(&mut inputs, "input_boxes", |s| match *s {
@@ -311,9 +303,7 @@ pub fn infer(checkpoint: &Path, mut inputs: TensorFile, device: &Device) -> Resu
     if let Some(v) = box_data.iter().find(|v| !v.is_finite()) {
         return Err(Error::Input(format!("input_boxes: coordinate {v} is not finite")));
     }
-    let mut w = ckpt.weights(device)?;
-    let model = Sam2Model::load(&mut w, config)?;
-    w.finish()?;
+    let model = ckpt.weights(device)?.build(|w| Sam2Model::load(w, config))?;
     let shape: [usize; 4] = px.shape.clone().try_into().expect("checked 4-D");
     let x = to_device(px.to_f32().expect("checked F32"), shape, device);
     let out = model.forward(x, &box_data, n)?;
