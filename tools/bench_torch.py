@@ -7,6 +7,7 @@
     python tools/bench_torch.py sam2_image      # hiera-large image embeddings, 1024x1024
     python tools/bench_torch.py sam2_decoder    # prompt encoder + mask decoder, 1 box
     python tools/bench_torch.py attention_owlv2 # SDPA alone on benches/attention.rs's shapes
+    python tools/bench_torch.py gemm_dinov2_fc1 # one linear layer on benches/gemm.rs's shapes
     python tools/bench_torch.py step_reference  # the whole step as the reference runs it (goal every step)
     python tools/bench_torch.py step_cached     # the whole step with the goal computed once
 
@@ -130,6 +131,22 @@ def _attention_case(shape):
     return case
 
 
+# benches/gemm.rs's shapes: (tokens m, inputs k, outputs n).
+GEMM_SHAPES = {"dinov2_fc1": (1161, 1024, 4096), "dinov2_fc2": (1161, 4096, 1024), "dinov2_qkv": (1161, 1024, 3072),
+               "owlv2_fc1": (3601, 768, 3072), "owlv2_fc2": (3601, 3072, 768),
+               "hiera_s1_fc1": (65536, 144, 576), "hiera_s1_fc2": (65536, 576, 144),
+               "hiera_s3_fc1": (4096, 576, 2304), "hiera_s3_fc2": (4096, 2304, 576), "hiera_s3_qkv": (4096, 576, 1728)}
+
+
+def _gemm_case(shape):
+    def case():
+        m, k, n = GEMM_SHAPES[shape]
+        # The weight as nn.Linear holds it, [n, k]; no bias (the Rust bench has no epilogue).
+        a, w = torch.randn(m, k), torch.randn(n, k)
+        return f"gemm {shape} {m}x{k}x{n} linear", lambda: torch.nn.functional.linear(a, w)
+    return case
+
+
 def _real_pipeline():
     """TorchPipeline at the real sizes (random init), with the committed CLIP tokenizer files."""
     sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
@@ -202,7 +219,8 @@ CASES = {"decoder": decoder_case, "dinov2": dinov2_case, "owlv2": owlv2_case, "o
          "step_reference": step_reference_case, "step_cached": step_cached_case,
          # `lastmeter bench step`'s name for the warm step.
          "step": step_cached_case,
-         **{f"attention_{a}": _attention_case(a) for a in ATTENTION_SHAPES}}
+         **{f"attention_{a}": _attention_case(a) for a in ATTENTION_SHAPES},
+         **{f"gemm_{g}": _gemm_case(g) for g in GEMM_SHAPES}}
 
 
 def peak_rss_mb():
