@@ -131,7 +131,7 @@ impl ScoreDecoder {
         ckpt.weights(device)?.build(|w| Self::load(w, config))
     }
 
-    /// Loads from weights with the PyTorch state-dict names; the caller calls [`Weights::finish`].
+    /// Loads from weights with the PyTorch state-dict names; the caller checks that every tensor was used ([`Weights::build`] does).
     /// Always f32, whatever the device's default (`--precision f16`): it makes the decision, costs
     /// ~36 MFLOP per sample at the released size, and its box inputs are unnormalised panorama pixels, which f16 rounds to 1-2 px.
     pub fn load(w: &mut Weights, config: DecoderConfig) -> Result<Self> {

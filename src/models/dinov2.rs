@@ -298,7 +298,7 @@ impl Dinov2Model {
         ckpt.weights(device)?.build(|w| Self::load(w, config))
     }
 
-    /// Loads from weights with hub key names; the caller calls [`Weights::finish`].
+    /// Loads from weights with hub key names; the caller checks that every tensor was used ([`Weights::build`] does).
     pub fn load(w: &mut Weights, config: Dinov2Config) -> Result<Self> {
         let d = config.hidden_size;
         let c = config.num_channels;

@@ -92,7 +92,7 @@ impl Owlv2ForObjectDetection {
         open_weights(&ckpt, device)?.build(|w| Self::load(w, config))
     }
 
-    /// Loads from weights with hub key names; the caller calls [`Weights::finish`].
+    /// Loads from weights with hub key names; the caller checks that every tensor was used ([`Weights::build`] does).
     pub fn load(w: &mut Weights, config: Owlv2Config) -> Result<Self> {
         let dv = config.vision_config.hidden_size;
         let dt = config.text_config.hidden_size;

@@ -115,7 +115,7 @@ impl Sam2Model {
     }
 
     /// Loads from weights with hub key names (dropping the video-model tensors
-    /// transformers ignores); the caller calls [`Weights::finish`].
+    /// transformers ignores); the caller checks that every tensor was used ([`Weights::build`] does).
     pub fn load(w: &mut Weights, config: Sam2Config) -> Result<Self> {
         let device = w.device().clone();
         let c = config.vision_config.fpn_hidden_size;
