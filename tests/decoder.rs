@@ -74,7 +74,7 @@ fn parity_on(name: &str, device: &Device, tol: f32) {
             Some(spec) => materialise_seeded(spec, tmp.path()),
             None => (case.join("checkpoint"), case.join("inputs.safetensors")),
         };
-        let out = common::infer_parity(ModelKind::Decoder, &case, (&ckpt, &inputs), tmp.path(), (name, device, tol), |_, g, e| common::rel_err(g, e));
+        let out = common::infer_parity(ModelKind::Decoder, &case, (&ckpt, &inputs), tmp.path(), (name, device, tol), common::rel_err_of);
         // Rows with zero boxes and zero embeddings: finite logits and an all-zero score matrix.
         let mut got = TensorFile::open(&out).unwrap();
         let score = got.take("score_matrix", &[]).unwrap();

@@ -50,5 +50,5 @@ fn vit_large_shapes() {
 /// `tools/make_fixtures.py --full DIR` (1.2 GB; not in CI).
 #[test]
 fn parity_full_size() {
-    common::full_size_parity("LASTMETER_DINOV2_FULL", ModelKind::Dinov2, 1e-4, |_, g, e| common::rel_err(g, e));
+    common::full_size_parity("LASTMETER_DINOV2_FULL", ModelKind::Dinov2, 1e-4, common::rel_err_of);
 }

@@ -337,5 +337,5 @@ fn hiera_large_shapes() {
 /// (0.9 GB; not in CI).
 #[test]
 fn parity_full_size() {
-    common::full_size_parity("LASTMETER_SAM2_FULL", ModelKind::Sam2, 1e-3, |_, g, e| common::rel_err(g, e));
+    common::full_size_parity("LASTMETER_SAM2_FULL", ModelKind::Sam2, 1e-3, common::rel_err_of);
 }

@@ -66,10 +66,15 @@ pub fn rel_err(got: &[f32], expected: &[f32]) -> f32 {
     lastmeter::infer::rel_err(got, expected)
 }
 
+/// [`rel_err`] as an error measure of [`compare_files_by`] (the tensor's name unused).
+pub fn rel_err_of(_key: &str, got: &[f32], expected: &[f32]) -> f32 {
+    rel_err(got, expected)
+}
+
 /// Compares every tensor of `expected` with the same name in `got`; returns the
 /// worst relative error, panicking on a missing tensor or a shape mismatch.
 pub fn compare_files(got: &Path, expected: &Path) -> Vec<(String, f32)> {
-    compare_files_by(got, expected, |_, g, e| rel_err(g, e))
+    compare_files_by(got, expected, rel_err_of)
 }
 
 /// [`compare_files`] with a caller's error measure `err(key, got, expected)`.
@@ -114,7 +119,7 @@ pub fn infer_parity(
 pub fn infer_case_parity(kind: ModelKind, case: &Path, backend: &str, device: &Device, tol: f32) {
     let dir = tempdir();
     let inputs = case.join("inputs.safetensors");
-    infer_parity(kind, case, (&case.join("checkpoint"), &inputs), dir.path(), (backend, device, tol), |_, g, e| rel_err(g, e));
+    infer_parity(kind, case, (&case.join("checkpoint"), &inputs), dir.path(), (backend, device, tol), rel_err_of);
 }
 
 /// Full-size parity on the CPU, when the environment variable `var` names a directory that a
