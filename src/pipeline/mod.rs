@@ -1,6 +1,6 @@
 //! One control step (SPEC.md §2): views in ([`views`]), the models and rules
 //! around them ([`policy`]), object-centric embeddings, the auxiliary stop and
-//! the action semantics ([`object_embedding`], [`stop`]), and debug images.
+//! the action semantics ([`object_embedding`](mod@object_embedding), [`stop`]), and debug images.
 //!
 //! This module holds the two geometric types they share: a binary [`Mask`] in
 //! panorama (or feature-grid) pixels and an inclusive [`PixelBox`].

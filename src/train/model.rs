@@ -211,7 +211,7 @@ pub fn logits(params: &[Tensor<2>], boxes: Tensor<2>, scores: Tensor<2>) -> Tens
 
 /// `CrossEntropyLoss()` of `[B, 3, 3]` logits (given as `[B, 9]`) against labels
 /// `[B, 3]`, as the reference calls it (`output.permute(0, 2, 1)`): the mean over
-/// the B x 3 (sample, head) pairs of -log_softmax(logits)[label].
+/// the B x 3 (sample, head) pairs of `-log_softmax(logits)[label]`.
 pub fn cross_entropy(logits: Tensor<2>, labels: &[[u8; 3]]) -> Tensor<1> {
     let [b, _] = logits.dims();
     let x = logits.reshape([b * 3, 3]);

@@ -755,13 +755,13 @@ pub fn gemm(a: &[f32], lda: usize, m: usize, b: &PackedB, c: &mut [f32], ldc: us
     gemm_raw(Kernel::best(), a, lda, m, b, c.as_mut_ptr(), c.len(), ldc, e)
 }
 
-/// [`gemm`] into fresh memory: every element of `c` (`[m, n]`, no row gaps) is written.
+/// [`gemm()`] into fresh memory: every element of `c` (`[m, n]`, no row gaps) is written.
 pub fn gemm_into(a: &[f32], lda: usize, m: usize, b: &PackedB, c: &mut [MaybeUninit<f32>], ldc: usize, e: &Epilogue) {
     assert!(ldc == b.n && c.len() == m * b.n, "gemm_into: C must be exactly [{m}, {}], found {} values, stride {ldc}", b.n, c.len());
     gemm_raw(Kernel::best(), a, lda, m, b, c.as_mut_ptr().cast(), c.len(), ldc, e)
 }
 
-/// [`gemm`] with a given micro-kernel (tests compare them).
+/// [`gemm()`] with a given micro-kernel (tests compare them).
 #[allow(clippy::too_many_arguments)]
 pub fn gemm_with(kernel: Kernel, a: &[f32], lda: usize, m: usize, b: &PackedB, c: &mut [f32], ldc: usize, e: &Epilogue) {
     gemm_raw(kernel, a, lda, m, b, c.as_mut_ptr(), c.len(), ldc, e)
