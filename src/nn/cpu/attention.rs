@@ -7,7 +7,7 @@
 //! computed transposed, `S^T = K Q^T` (`[Nk][NR]`, keys down, queries across),
 //! so that the softmax over keys is a column-wise reduction in whole vectors
 //! and `S^T` itself is already the packed B operand of `O^T = V^T P^T`. Keys
-//! go by chunks of `KEYS` (224) with an online softmax (a running max per query;
+//! go by chunks of `KEYS` (16 micro-tile rows, `16 * MR`) with an online softmax (a running max per query;
 //! the sums and `O^T` rescale when it grows), so that a chunk's scores never
 //! leave L1; the micro-kernel is the GEMM's.
 
