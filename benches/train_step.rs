@@ -14,8 +14,14 @@
 //!
 //! On flex the first two run the CPU fast path (`LASTMETER_CPU_KERNELS=0`
 //! switches it off, as for the models).
+//!
+//! The `machine` group measures what the step is held against: the FMA peak (independent
+//! 8-lane fused multiply-adds on every thread of the pool; throughput in flops) and the memory
+//! bandwidth of Adam's traffic (three arrays of the released decoder's 13.6 M parameters read
+//! and written, as Adam's parameter and moments are each step; throughput in bytes).
 
-use criterion::{Criterion, criterion_group, criterion_main};
+use criterion::{Criterion, Throughput, criterion_group, criterion_main};
+use rayon::prelude::*;
 use lastmeter::checkpoint::{random_file, to_device, to_host};
 use lastmeter::models::decoder::DecoderConfig;
 use lastmeter::train::model::{self, Adam, Params};
@@ -64,5 +70,59 @@ fn bench(c: &mut Criterion) {
     g.finish();
 }
 
-criterion_group!(benches, bench);
+/// FMAs per thread per timed iteration, in chains of 12 independent accumulators.
+const FMA_ITERS: usize = 1 << 20;
+
+/// `FMA_ITERS` rounds of 12 independent 8-lane FMAs; returns a value the optimiser must keep.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+fn fma_chains(seed: f32) -> f32 {
+    use std::arch::x86_64::*;
+    let (a, b) = (_mm256_set1_ps(0.999_999), _mm256_set1_ps(1e-7));
+    let mut acc = [_mm256_set1_ps(seed); 12];
+    for _ in 0..FMA_ITERS {
+        for v in acc.iter_mut() {
+            *v = _mm256_fmadd_ps(*v, a, b);
+        }
+    }
+    let mut s = _mm256_setzero_ps();
+    for v in acc {
+        s = _mm256_add_ps(s, v);
+    }
+    let mut out = [0f32; 8];
+    // SAFETY: `out` holds 8 floats.
+    unsafe { _mm256_storeu_ps(out.as_mut_ptr(), s) };
+    out.iter().sum()
+}
+
+fn machine(c: &mut Criterion) {
+    let threads = rayon::current_num_threads();
+    let mut g = c.benchmark_group("machine");
+    g.sample_size(20);
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
+        g.throughput(Throughput::Elements((threads * FMA_ITERS * 12 * 16) as u64));
+        g.bench_function(format!("fma_peak_avx2_{threads}_threads"), |b| {
+            // SAFETY: the CPU has AVX2 and FMA (checked above).
+            b.iter(|| (0..threads).into_par_iter().map(|i| unsafe { fma_chains(i as f32) }).sum::<f32>())
+        });
+    }
+    let n = Params::tensor_shapes(&DecoderConfig::released()).iter().map(|s| s[0] * s[1]).sum::<usize>();
+    let (mut p, mut m, mut v) = (vec![1f32; n], vec![0.5f32; n], vec![0.25f32; n]);
+    g.throughput(Throughput::Bytes((n * 4 * 6) as u64));
+    g.bench_function("adam_traffic_3_arrays_read_write", |b| {
+        b.iter(|| {
+            p.par_chunks_mut(1 << 16).zip(m.par_chunks_mut(1 << 16)).zip(v.par_chunks_mut(1 << 16)).for_each(|((p, m), v)| {
+                for i in 0..p.len() {
+                    m[i] = m[i] * 0.9 + 0.1;
+                    v[i] = v[i] * 0.999 + 0.001;
+                    p[i] -= 1e-6 * m[i] / (v[i] + 1e-8);
+                }
+            })
+        })
+    });
+    g.finish();
+}
+
+criterion_group!(benches, bench, machine);
 criterion_main!(benches);

@@ -452,21 +452,12 @@ pub fn write_safetensors(path: impl AsRef<Path>, tensors: &[(String, HostTensor)
     })
 }
 
-/// splitmix64's state advances by this constant per draw, so the stream can be entered anywhere.
-const SPLITMIX_GAMMA: u64 = 0x9E37_79B9_7F4A_7C15;
+use crate::rng::GAMMA as SPLITMIX_GAMMA;
 
 /// `n` values of the stream from `state` on, uniform in `[-half_width, half_width]`.
-fn noise(mut state: u64, n: usize, half_width: f32) -> Vec<f32> {
-    (0..n)
-        .map(|_| {
-            state = state.wrapping_add(SPLITMIX_GAMMA);
-            let mut z = state;
-            z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-            z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-            z ^= z >> 31;
-            ((z >> 40) as f32 / (1u64 << 24) as f32 * 2.0 - 1.0) * half_width
-        })
-        .collect()
+fn noise(state: u64, n: usize, half_width: f32) -> Vec<f32> {
+    let mut rng = crate::rng::SplitMix64(state);
+    (0..n).map(|_| rng.symmetric_f32(half_width)).collect()
 }
 
 /// Seeded pseudo-random f32 tensors of the given names and shapes, uniform in

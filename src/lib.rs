@@ -15,6 +15,7 @@ pub mod infer;
 pub mod models;
 pub mod nn;
 pub mod pipeline;
+pub mod rng;
 pub mod runtime;
 pub mod serve;
 pub mod sim;

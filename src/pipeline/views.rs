@@ -174,10 +174,9 @@ impl ViewSet {
         if paths.len() != NUM_VIEWS {
             return Err(Error::Input(format!("{} view files given, expected {NUM_VIEWS} (front, right, back, left)", paths.len())));
         }
-        let views = paths
-            .iter()
-            .map(|p| read_view_file(p).and_then(|b| decode_view(&b, p)))
-            .collect::<Result<Vec<_>>>()?;
+        use rayon::prelude::*;
+        // Decoded in parallel: four JPEGs are a good part of a step on the small models.
+        let views = paths.par_iter().map(|p| read_view_file(p).and_then(|b| decode_view(&b, p))).collect::<Result<Vec<_>>>()?;
         Ok(ViewSet { views })
     }
 
@@ -229,3 +228,16 @@ impl ViewSet {
 pub const PANORAMA_HEIGHT: usize = VIEW_HEIGHT;
 /// Panorama width.
 pub const PANORAMA_WIDTH: usize = NUM_VIEWS * VIEW_WIDTH;
+
+/// Encodes an RGB image as a baseline JPEG of `quality` (1-100); `what` names it in errors.
+pub fn encode_jpeg(img: &image::RgbImage, quality: u8, what: &Path) -> Result<Vec<u8>> {
+    let mut bytes = Vec::new();
+    let (w, h) = (u16::try_from(img.width()), u16::try_from(img.height()));
+    let (Ok(w), Ok(h)) = (w, h) else {
+        return Err(Error::Input(format!("{}: {}x{} is too large for JPEG", what.display(), img.width(), img.height())));
+    };
+    jpeg_encoder::Encoder::new(&mut bytes, quality)
+        .encode(img.as_raw(), w, h, jpeg_encoder::ColorType::Rgb)
+        .map_err(|e| Error::Input(format!("{}: cannot encode JPEG: {e}", what.display())))?;
+    Ok(bytes)
+}

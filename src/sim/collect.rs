@@ -50,30 +50,32 @@ pub struct CollectOptions {
     pub out: PathBuf,
     /// Only this many of the 715 training starts, spread evenly.
     pub subset: Option<usize>,
+    /// Draw a progress bar (on a terminal).
+    pub progress: bool,
 }
 
-/// Encodes an image as JPEG bytes.
+/// Encodes a view as JPEG bytes at [`JPEG_QUALITY`].
 pub fn jpeg_bytes(img: &image::RgbImage, what: &Path) -> Result<Vec<u8>> {
-    let mut bytes = Vec::new();
-    image::codecs::jpeg::JpegEncoder::new_with_quality(&mut bytes, JPEG_QUALITY)
-        .encode_image(img)
-        .map_err(|e| Error::Input(format!("{}: cannot encode JPEG: {e}", what.display())))?;
-    Ok(bytes)
+    crate::pipeline::views::encode_jpeg(img, JPEG_QUALITY, what)
 }
 
 /// Writes the four views of a render as `dir/{0..3}.jpg`, and the target's ground-truth mask
 /// as `dir/mask.png` (1920 x 640, 255 = target; what `lastmeter extract --masks given` reads).
+/// The five files are encoded in parallel (encoding took as long as rendering).
 pub fn write_views(dir: &Path, r: &Render) -> Result<()> {
+    use rayon::prelude::*;
     std::fs::create_dir_all(dir).map_err(|e| Error::io(dir, e))?;
-    for (i, v) in r.views.iter().enumerate() {
-        let p = dir.join(format!("{i}.jpg"));
-        std::fs::write(&p, jpeg_bytes(&v.image, &p)?).map_err(|e| Error::io(&p, e))?;
-    }
-    let m = r.target_mask();
-    let img = image::GrayImage::from_raw(m.width() as u32, m.height() as u32, m.data().iter().map(|&b| if b { 255 } else { 0 }).collect())
-        .expect("mask size");
-    let p = dir.join(crate::train::extract::MASK_FILE);
-    img.save_with_format(&p, image::ImageFormat::Png).map_err(|e| Error::Input(format!("{}: cannot write PNG: {e}", p.display())))
+    (0..=r.views.len()).into_par_iter().try_for_each(|i| {
+        if let Some(v) = r.views.get(i) {
+            let p = dir.join(format!("{i}.jpg"));
+            return std::fs::write(&p, jpeg_bytes(&v.image, &p)?).map_err(|e| Error::io(&p, e));
+        }
+        let m = r.target_mask();
+        let img = image::GrayImage::from_raw(m.width() as u32, m.height() as u32, m.data().iter().map(|&b| if b { 255 } else { 0 }).collect())
+            .expect("mask size");
+        let p = dir.join(crate::train::extract::MASK_FILE);
+        img.save_with_format(&p, image::ImageFormat::Png).map_err(|e| Error::Input(format!("{}: cannot write PNG: {e}", p.display())))
+    })
 }
 
 /// `|c_a - c_b|` of two masks' centres of mass (panorama pixels); `None` when one is empty.
@@ -98,7 +100,6 @@ pub fn selected_starts(subset: Option<usize>) -> Result<Vec<(usize, Start)>> {
 
 /// Runs the collection; returns the record written to `sim_collection.json`.
 pub fn collect(opts: &CollectOptions) -> Result<Value> {
-    let started = Instant::now();
     let scene = Scene::load(&opts.scene)?;
     let starts = selected_starts(opts.subset)?;
     let out = &opts.out;
@@ -108,10 +109,23 @@ pub fn collect(opts: &CollectOptions) -> Result<Value> {
             return Err(Error::Input(format!("{}: exists and is not empty; collect into a new directory", out.display())));
         }
     }
+    collect_starts(&scene, out, &starts, opts.progress)
+}
+
+/// Whether `dir` holds trajectory `dir` complete with `steps` steps (`actions.csv` is written last).
+fn trajectory_done(dir: &Path, steps: usize) -> bool {
+    crate::train::emb::read_actions(&dir.join("actions.csv")).is_ok_and(|a| a.len() == steps)
+}
+
+/// Collects the expert's trajectories from `starts` (index among the 715, start) into `out`.
+/// Trajectories already complete there (an earlier, interrupted run of the same starts) are
+/// kept, not rendered again; the record covers them all.
+pub fn collect_starts(scene: &Scene, out: &Path, starts: &[(usize, Start)], progress: bool) -> Result<Value> {
+    let started = Instant::now();
     std::fs::create_dir_all(out).map_err(|e| Error::io(out, e))?;
     write_atomic(&out.join("target_object.txt"), format!("{}\n", scene.prompt()).as_bytes())?;
     let goal = scene.goal;
-    let goal_render = render::render(&scene, &goal);
+    let goal_render = render::render(scene, &goal);
     write_views(&out.join("Goal_Images"), &goal_render)?;
     let goal_mask = goal_render.target_mask();
     if goal_mask.is_empty() {
@@ -119,35 +133,43 @@ pub fn collect(opts: &CollectOptions) -> Result<Value> {
     }
 
     let mut trajectories = Vec::new();
-    let (mut steps_total, mut render_s, mut outside) = (0usize, 0.0f64, 0usize);
+    let (mut steps_total, mut render_s, mut renders, mut outside, mut kept) = (0usize, 0.0f64, 0usize, 0usize, 0usize);
     let mut tau: Option<f64> = None;
+    let pb = super::rollout::progress_bar(starts.len(), progress, "sim collect");
     for (k, (index, start)) in starts.iter().enumerate() {
         let name = format!("{k:03}");
         let dir = out.join(&name);
         let traj = expert::expert_trajectory(&start.pose(&goal), &goal, MAX_EXPERT_STEPS)
             .ok_or_else(|| Error::Input(format!("trajectory {name} ({start:?}): the expert did not stop within {MAX_EXPERT_STEPS} steps")))?;
-        let mut csv = String::new();
-        let mut last_mask = None;
-        for (s, (pose, action)) in traj.iter().enumerate() {
-            let t = Instant::now();
-            let r = render::render(&scene, pose);
-            render_s += t.elapsed().as_secs_f64();
-            write_views(&dir.join(format!("{s:02}")), &r)?;
-            let [x, y, th] = action.classes();
-            csv.push_str(&format!("{x} {y} {th}\n"));
-            if s + 1 == traj.len() {
-                last_mask = Some(r.target_mask());
-            }
-        }
-        write_atomic(&dir.join("actions.csv"), csv.as_bytes())?;
-        steps_total += traj.len();
         let final_pose = traj.last().expect("at least one step").0;
+        let last_mask = if trajectory_done(&dir, traj.len()) {
+            kept += 1;
+            render::target_mask(scene, &final_pose)
+        } else {
+            let mut csv = String::new();
+            let mut last = None;
+            for (s, (pose, action)) in traj.iter().enumerate() {
+                let t = Instant::now();
+                let r = render::render(scene, pose);
+                render_s += t.elapsed().as_secs_f64();
+                renders += 1;
+                write_views(&dir.join(format!("{s:02}")), &r)?;
+                let [x, y, th] = action.classes();
+                csv.push_str(&format!("{x} {y} {th}\n"));
+                if s + 1 == traj.len() {
+                    last = Some(r.target_mask());
+                }
+            }
+            write_atomic(&dir.join("actions.csv"), csv.as_bytes())?;
+            last.expect("a step")
+        };
+        steps_total += traj.len();
         let err = final_pose.relative_to(&goal);
         let (trans, yaw) = (err.x.hypot(err.y), err.yaw.abs());
         // The paper's collection tolerance; with exact execution the expert always meets it.
         let within = trans <= 0.2 && yaw <= 6f64.to_radians();
         outside += usize::from(!within);
-        let d_com = last_mask.as_ref().and_then(|m| com_distance(m, &goal_mask));
+        let d_com = com_distance(&last_mask, &goal_mask);
         if let Some(d) = d_com {
             tau = Some(tau.map_or(d, |t: f64| t.max(d)));
         }
@@ -162,19 +184,23 @@ pub fn collect(opts: &CollectOptions) -> Result<Value> {
             "within_tolerance": within,
             "final_d_com_px": d_com,
         }));
-        if (k + 1) % 25 == 0 || k + 1 == starts.len() {
+        pb.inc(1);
+        pb.set_message(format!("{steps_total} steps"));
+        if pb.is_hidden() && ((k + 1) % 25 == 0 || k + 1 == starts.len()) {
             eprintln!("sim collect: {}/{} trajectories, {steps_total} steps, {:.0} s", k + 1, starts.len(), started.elapsed().as_secs_f64());
         }
     }
+    pb.finish_and_clear();
     let record = json!({
         "scene": scene.path.display().to_string(),
         "prompt": scene.prompt(),
         "goal": pose_json(&goal),
         "trajectories_total": trajectories.len(),
+        "trajectories_kept_from_an_earlier_run": kept,
         "steps_total": steps_total,
         "outside_tolerance": outside,
         "tau_com_px": tau,
-        "render_ms_per_step": if steps_total > 0 { render_s * 1e3 / steps_total as f64 } else { 0.0 },
+        "render_ms_per_step": if renders > 0 { render_s * 1e3 / renders as f64 } else { 0.0 },
         "seconds": started.elapsed().as_secs_f64(),
         "views_per_step": NUM_VIEWS,
         "trajectories": trajectories,

@@ -9,7 +9,7 @@
 //!
 //! Start poses in the goal frame: `x = -r cos(angle)`, `y = r sin(angle)`, `yaw = heading`.
 
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 
 use super::scene::Pose;
 use crate::pipeline::{Action, Direction};
@@ -68,7 +68,7 @@ pub fn expert_action(robot: &Pose, goal: &Pose) -> Action {
 }
 
 /// A start: radial distance, approach angle and heading, relative to the goal pose.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct Start {
     /// Metres.
     pub radius: f64,

@@ -1,16 +1,25 @@
-//! A closed-loop simulator (issue 13): collect demonstrations, train, and score rollouts with
-//! the paper's protocol, no robot needed.
+//! A closed-loop simulator: collect demonstrations, train, and score rollouts with the paper's
+//! protocol, no robot needed.
 //!
 //! - [`scene`]: the scene file (JSON) and what it builds (room, target, distractors, cameras, goal);
 //! - [`render`]: the CPU rasterizer: four 640 x 480 views of a pose and the target's ground-truth mask;
-//! - [`expert`]: SPEC.md §3's expert and the paper's training and evaluation starts;
+//! - [`expert`]: the expert of the training data and the paper's training and evaluation starts;
+//! - [`collision`]: Spot's footprint against the walls and the objects;
 //! - [`collect`]: `lastmeter sim collect`, the reference's dataset layout;
-//! - [`rollout`] (+ [`plot`]): `lastmeter sim rollout`, SPEC.md §4's metrics, a table, JSON and a top-down PNG.
+//! - [`rollout`]: `lastmeter sim rollout`, closed-loop episodes ([`perturb`]: the paper's failure
+//!   causes as perturbations); [`metrics`]: the evaluation metrics and table; [`plot`]: the
+//!   top-down PNG;
+//! - [`experiment`]: `lastmeter sim experiment`, collect -> extract -> train -> rollouts (-> DAgger)
+//!   and a report, resumable.
 //!
 //! `src/main.rs` only delegates its `sim` subcommand to [`run`].
 
 pub mod collect;
+pub mod collision;
+pub mod experiment;
 pub mod expert;
+pub mod metrics;
+pub mod perturb;
 pub mod plot;
 pub mod render;
 pub mod rollout;
@@ -44,6 +53,8 @@ pub enum SimCommand {
     },
     /// Closed-loop episodes from the paper's 49 evaluation starts; metrics as a table, JSON and a PNG.
     Rollout(RolloutArgs),
+    /// The paper's experiment in one command: collect -> extract -> train -> rollouts (-> DAgger), a report.
+    Experiment(experiment::ExperimentArgs),
     /// Render the four views (and the target mask) of one pose: PNGs and the render time.
     Render {
         /// Scene file.
@@ -118,6 +129,15 @@ pub struct RolloutArgs {
     /// Mask IoU in the auxiliary stop (the paper) instead of box IoU (the released code).
     #[arg(long)]
     pub mask_iou: bool,
+    /// Perturb the policy's observations: mask-drop=P,box-jitter=PX,light=F (any subset).
+    #[arg(long, default_value = "none")]
+    pub perturb: String,
+    /// Seed of the perturbations' draws.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Do not end episodes when Spot's footprint hits a wall or an object.
+    #[arg(long)]
+    pub no_collisions: bool,
     /// Compute device: cpu or wgpu.
     #[arg(long, default_value = "cpu")]
     pub device: String,
@@ -133,7 +153,8 @@ pub struct RolloutArgs {
 pub fn run(cmd: SimCommand) -> Result<()> {
     match cmd {
         SimCommand::Collect { scene, out, subset } => {
-            let record = collect::collect(&collect::CollectOptions { scene, out: out.clone(), subset })?;
+            let progress = std::io::IsTerminal::is_terminal(&std::io::stderr());
+            let record = collect::collect(&collect::CollectOptions { scene, out: out.clone(), subset, progress })?;
             let mut s = record.clone();
             s.as_object_mut().expect("object").remove("trajectories");
             s["out"] = json!(out.display().to_string());
@@ -166,9 +187,18 @@ pub fn run(cmd: SimCommand) -> Result<()> {
                 max_steps: a.max_steps,
                 tau_com: a.tau_com,
                 dataset: a.dataset,
+                perturb: perturb::Perturbation::parse(&a.perturb)?,
+                seed: a.seed,
+                collisions: !a.no_collisions,
+                progress: std::io::IsTerminal::is_terminal(&std::io::stderr()),
             };
             let summary = rollout::rollout(&opts, &device)?;
             eprintln!("{summary}");
+            Ok(())
+        }
+        SimCommand::Experiment(a) => {
+            let r = experiment::run(a)?;
+            println!("{r}");
             Ok(())
         }
         SimCommand::Render { scene, pose, out, repeat } => {

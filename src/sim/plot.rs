@@ -1,12 +1,12 @@
 //! The top-down PNG of a rollout: room, objects, the goal pose with its 0.3 m circle, and
 //! every episode's path (a dot at the start, a short heading tick at the end: green when the
-//! episode met edge alignment, red when not).
+//! episode met edge alignment, red when not, black when it collided).
 
 use std::path::Path;
 
 use image::{Rgb, RgbImage};
 
-use super::rollout::EpisodeResult;
+use super::metrics::EpisodeResult;
 use super::scene::{Scene, TARGET_ID};
 use crate::error::{Error, Result};
 
@@ -110,7 +110,11 @@ pub fn paths_png(path: &Path, scene: &Scene, episodes: &[EpisodeResult]) -> Resu
         }
         let (a, z) = (e.path[0], *e.path.last().expect("a pose"));
         c.dot(a.x, a.y, 3, col);
-        let end = if e.edge_alignment { Rgb([0, 150, 0]) } else { Rgb([220, 0, 0]) };
+        let end = match (e.collision, e.edge_alignment) {
+            (Some(_), _) => Rgb([0, 0, 0]),
+            (None, true) => Rgb([0, 150, 0]),
+            (None, false) => Rgb([220, 0, 0]),
+        };
         c.dot(z.x, z.y, 2, end);
         c.line((z.x, z.y), (z.x + 0.12 * z.yaw.cos(), z.y + 0.12 * z.yaw.sin()), end, 2);
     }

@@ -9,33 +9,34 @@
 //! decoder still run. `--max-steps` stands for the 100 s limit: an episode that has not stopped
 //! by then is a failure.
 //!
-//! Metrics, from the final pose (in the goal frame) and the final observation's ground-truth
-//! mask (whatever the perception, so they measure the pose, not the detector):
-//! - translation success: stopped, and within 0.3 m of the goal;
-//! - edge alignment: translation success and |yaw error| <= 8°;
-//! - object alignment: translation success and d_CoM <= tau_CoM (centre of mass of the target's
-//!   mask in the final vs the goal panorama; tau_CoM from the training trajectories' final
-//!   observations: `--tau-com`, else the collection record of `--dataset`, else computed here
-//!   from the expert's trajectories from all 715 training starts).
+//! Every motion is checked for collisions of Spot's footprint with the walls and the objects
+//! ([`super::collision`]); a collision ends the episode as a failure (`--no-collisions` turns
+//! the check off). `--perturb` adds the paper's failure causes ([`super::perturb`]).
+//!
+//! Metrics ([`super::metrics`]), from the final pose (in the goal frame) and the final
+//! observation's ground-truth mask (whatever the perception, so they measure the pose, not the
+//! detector); tau_CoM from the training trajectories' final observations: `--tau-com`, else the
+//! collection record of `--dataset`, else computed here from the expert's trajectories from all
+//! 715 training starts.
 
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
-use serde::Serialize;
 use serde_json::{Value, json};
 
 use super::collect::{self, RECORD_FILE, com_distance, jpeg_bytes};
+use super::collision::{self, Hit};
 use super::expert::{self, Start};
-use super::render;
+use super::metrics::{self, EpisodeResult};
+use super::perturb::Perturbation;
+use super::render::{self, Render};
 use super::scene::{Pose, Scene};
 use crate::error::{Error, Result};
 use crate::pipeline::views::decode_view;
-use crate::pipeline::{Episode, Mask, Policy, PolicyConfig, ViewSet};
+use crate::pipeline::{Action, Episode, Mask, Policy, PolicyConfig, ViewSet};
 
-/// Translation success radius, metres (SPEC.md §4).
-pub const TRANSLATION_TOLERANCE_M: f64 = 0.3;
-/// Edge alignment yaw tolerance, degrees (the paper; the released rollout code uses < 0.15 rad).
-pub const YAW_TOLERANCE_DEG: f64 = 8.0;
+pub use super::metrics::{TRANSLATION_TOLERANCE_M, YAW_TOLERANCE_DEG};
+
 /// Default step limit standing for the 100 s limit (about 3.3 s per step on the robot: inference,
 /// the displacement command and the reference's 1 s pause).
 pub const DEFAULT_MAX_STEPS: usize = 30;
@@ -47,6 +48,16 @@ pub enum Perception {
     Models,
     /// The renderer's ground-truth mask (box = its tight box).
     GroundTruth,
+}
+
+impl Perception {
+    /// `models` or `ground-truth`.
+    pub fn name(self) -> &'static str {
+        match self {
+            Perception::Models => "models",
+            Perception::GroundTruth => "ground-truth",
+        }
+    }
 }
 
 /// Who drives.
@@ -82,42 +93,22 @@ pub struct RolloutOptions {
     pub tau_com: Option<f64>,
     /// A collected dataset whose record gives tau_CoM.
     pub dataset: Option<PathBuf>,
-}
-
-/// One episode's outcome.
-#[derive(Debug, Clone, Serialize)]
-pub struct EpisodeResult {
-    /// The start.
-    pub start: Start,
-    /// Steps taken (policy calls).
-    pub steps: usize,
-    /// Ended by 2 consecutive stops within the limit.
-    pub stopped: bool,
-    /// Final pose in the goal frame: x, y (m), yaw (deg).
-    pub final_error: [f64; 3],
-    /// Distance to the goal, metres.
-    pub translation_error_m: f64,
-    /// |yaw error|, degrees.
-    pub yaw_error_deg: f64,
-    /// d_CoM of the final observation, panorama pixels (`None`: the target is not visible).
-    pub d_com_px: Option<f64>,
-    /// Stopped within 0.3 m.
-    pub translation_success: bool,
-    /// And |yaw| <= 8°.
-    pub edge_alignment: bool,
-    /// And d_CoM <= tau_CoM.
-    pub object_alignment: bool,
-    /// Poses visited (world frame), the start first, the final pose last.
-    pub path: Vec<Pose>,
-    /// Actions taken, classes `[x, y, theta]`.
-    pub actions: Vec<[usize; 3]>,
+    /// What the policy's observations suffer.
+    pub perturb: Perturbation,
+    /// Seed of the perturbations' draws.
+    pub seed: u64,
+    /// Collisions end episodes (the default).
+    pub collisions: bool,
+    /// Draw a progress bar (on a terminal).
+    pub progress: bool,
 }
 
 /// Views the policy sees: the render through JPEG, as collected datasets store them.
-fn observed_views(r: &render::Render) -> Result<ViewSet> {
+fn observed_views(r: &Render) -> Result<ViewSet> {
+    use rayon::prelude::*;
     let views = r
         .views
-        .iter()
+        .par_iter()
         .enumerate()
         .map(|(i, v)| {
             let name = PathBuf::from(format!("<rendered view {i}>"));
@@ -143,88 +134,133 @@ pub fn tau_com_from_training(scene: &Scene) -> Result<f64> {
     tau.ok_or_else(|| Error::Input(format!("{}: the target is never visible at the end of a training trajectory", scene.path.display())))
 }
 
-fn tau_from_dataset(dir: &Path) -> Result<f64> {
+/// tau_CoM from a `sim collect` dataset's record.
+pub fn tau_from_dataset(dir: &Path) -> Result<f64> {
     let p = dir.join(RECORD_FILE);
     let text = std::fs::read_to_string(&p).map_err(|e| Error::io(&p, e))?;
     let v: Value = serde_json::from_str(&text).map_err(|e| Error::Json { path: p.clone(), source: e })?;
     v["tau_com_px"].as_f64().ok_or_else(|| Error::Input(format!("{}: no number `tau_com_px`", p.display())))
 }
 
-/// Runs every episode; writes `rollouts.json`, `table.txt` and `paths.png` to `out`; returns the JSON.
-pub fn rollout(opts: &RolloutOptions, device: &burn::tensor::Device) -> Result<Value> {
-    let started = Instant::now();
-    let scene = Scene::load(&opts.scene)?;
-    if opts.max_steps == 0 {
-        return Err(Error::Input("--max-steps 0: expected at least 1".into()));
-    }
-    let tau = match (opts.tau_com, &opts.dataset) {
-        (Some(t), _) => t,
-        (None, Some(d)) => tau_from_dataset(d)?,
-        (None, None) => {
-            eprintln!("sim rollout: computing tau_CoM from the expert's 715 training trajectories (pass --tau-com or --dataset to skip)");
-            tau_com_from_training(&scene)?
-        }
-    };
-    std::fs::create_dir_all(&opts.out).map_err(|e| Error::io(&opts.out, e))?;
-    let goal = scene.goal;
-    let goal_render = render::render(&scene, &goal);
-    let goal_mask = goal_render.target_mask();
+/// A driver ready to run episodes: the expert, or a policy with its goal set.
+pub enum Pilot {
+    /// The expert.
+    Expert,
+    /// A loaded policy and its mask source.
+    Policy(Box<Policy>, Perception),
+}
 
-    let mut policy = match &opts.driver {
-        Driver::Expert => None,
-        Driver::Policy { weights, perception, config } => {
-            let mut p = Policy::load(weights, device, *config)?;
-            let gv = observed_views(&goal_render)?;
-            let g = match perception {
-                Perception::GroundTruth => p.set_goal_with_mask(&gv, scene.prompt(), &goal_mask)?,
-                Perception::Models => p.set_goal(&gv, scene.prompt())?,
-            };
-            if g.observation.detection.is_none() {
-                eprintln!("sim rollout: warning: nothing detected in the goal views");
+impl Pilot {
+    /// Loads `driver` for `scene` (a policy's goal from the goal pose's views, under the scene's own light).
+    pub fn load(driver: &Driver, scene: &Scene, device: &burn::tensor::Device) -> Result<Self> {
+        match driver {
+            Driver::Expert => Ok(Pilot::Expert),
+            Driver::Policy { weights, perception, config } => {
+                let mut p = Policy::load(weights, device, *config)?;
+                let goal_render = render::render(scene, &scene.goal);
+                let gv = observed_views(&goal_render)?;
+                let g = match perception {
+                    Perception::GroundTruth => p.set_goal_with_mask(&gv, scene.prompt(), &goal_render.target_mask())?,
+                    Perception::Models => p.set_goal(&gv, scene.prompt())?,
+                };
+                if g.observation.detection.is_none() {
+                    eprintln!("sim rollout: warning: nothing detected in the goal views");
+                }
+                Ok(Pilot::Policy(Box::new(p), *perception))
             }
-            Some((p, *perception))
         }
-    };
+    }
+}
 
-    let (mut render_s, mut renders, mut policy_s) = (0.0f64, 0usize, 0.0f64);
-    let mut episodes = Vec::new();
-    for (k, start) in opts.starts.iter().enumerate() {
+/// A state an episode visits, as a recorder (DAgger's collection) sees it.
+pub struct Visit<'a> {
+    /// The render at the pose, under the scene's light (what a collection records).
+    pub render: &'a Render,
+    /// The pose (world frame).
+    pub pose: Pose,
+    /// The expert's action there.
+    pub expert: Action,
+    /// Step index in the episode.
+    pub step: usize,
+}
+
+/// The fixed parts of a set of episodes in one scene.
+pub struct Course<'a> {
+    /// The scene.
+    pub scene: &'a Scene,
+    /// The scene the current views are rendered in (a dimmed light), when it differs.
+    pub observed: Option<Scene>,
+    /// The goal's ground-truth mask.
+    pub goal_mask: Mask,
+    /// tau_CoM.
+    pub tau: f64,
+    /// Step limit.
+    pub max_steps: usize,
+    /// Perturbations of the policy's observations.
+    pub perturb: Perturbation,
+    /// Seed of their draws.
+    pub seed: u64,
+    /// Whether collisions end episodes.
+    pub collisions: bool,
+}
+
+impl<'a> Course<'a> {
+    /// The course of `scene` with these settings.
+    pub fn new(scene: &'a Scene, tau: f64, max_steps: usize, perturb: Perturbation, seed: u64, collisions: bool) -> Result<Self> {
+        if max_steps == 0 {
+            return Err(Error::Input("--max-steps 0: expected at least 1".into()));
+        }
+        Ok(Course { scene, observed: perturb.observed_scene(scene), goal_mask: render::target_mask(scene, &scene.goal), tau, max_steps, perturb, seed, collisions })
+    }
+
+    /// Runs one episode from `start` (number `index` of the set, for the perturbations' draws),
+    /// calling `visit` at every state before the driver acts.
+    pub fn episode(&self, pilot: &mut Pilot, index: usize, start: &Start, visit: &mut dyn FnMut(Visit) -> Result<()>) -> Result<EpisodeResult> {
+        let (scene, goal) = (self.scene, self.scene.goal);
         let mut pose = start.pose(&goal);
         let mut path = vec![pose];
         let mut actions = Vec::new();
         let mut episode = Episode::new(2, None);
-        if let Some((p, _)) = policy.as_mut() {
+        if let Pilot::Policy(p, _) = pilot {
             p.reset();
         }
-        let mut stopped = false;
+        let (mut stopped, mut collision) = (false, None::<Hit>);
+        if self.collisions {
+            collision = collision::hit_at(scene, &pose);
+        }
         let mut last_mask: Option<Mask> = None;
-        for _ in 0..opts.max_steps {
-            let t = Instant::now();
-            let r = render::render(&scene, &pose);
-            render_s += t.elapsed().as_secs_f64();
-            renders += 1;
+        for step in 0..self.max_steps {
+            if collision.is_some() {
+                break;
+            }
+            let r = render::render(scene, &pose);
             let mask = r.target_mask();
-            let t = Instant::now();
-            let (action, done) = match policy.as_mut() {
-                None => {
-                    let a = expert::expert_action(&pose, &goal);
-                    (a, episode.observe(a, std::time::Duration::ZERO).is_done())
-                }
-                Some((p, perception)) => {
-                    let views = observed_views(&r)?;
+            let expert_action = expert::expert_action(&pose, &goal);
+            visit(Visit { render: &r, pose, expert: expert_action, step })?;
+            let (action, done) = match pilot {
+                Pilot::Expert => (expert_action, episode.observe(expert_action, std::time::Duration::ZERO).is_done()),
+                Pilot::Policy(p, perception) => {
+                    let seen = match &self.observed {
+                        Some(dim) => render::render(dim, &pose),
+                        None => r,
+                    };
+                    let views = observed_views(&seen)?;
                     let o = match perception {
-                        Perception::GroundTruth => p.step_with_mask(&views, &mask)?,
+                        Perception::GroundTruth => p.step_with_mask(&views, &self.perturb.mask(&mask, self.seed, index, step))?,
                         Perception::Models => p.step(&views)?,
                     };
                     (o.action, o.episode.is_done())
                 }
             };
-            policy_s += t.elapsed().as_secs_f64();
             actions.push(action.classes());
-            pose = pose.step(action);
+            let next = pose.step(action);
+            if self.collisions {
+                collision = collision::hit_along(scene, &pose, &next);
+            }
+            pose = next;
             path.push(pose);
             last_mask = Some(mask);
-            if done {
+            if done && collision.is_none() {
                 stopped = true;
                 break;
             }
@@ -233,83 +269,105 @@ pub fn rollout(opts: &RolloutOptions, device: &burn::tensor::Device) -> Result<V
         // move), else a fresh one at the pose the last action reached.
         let final_mask = match (stopped, last_mask) {
             (true, Some(m)) => m,
-            _ => render::target_mask(&scene, &pose),
+            _ => render::target_mask(scene, &pose),
         };
-        let e = pose.relative_to(&goal);
-        let trans = e.x.hypot(e.y);
-        let yaw = e.yaw.abs().to_degrees();
-        let d_com = com_distance(&final_mask, &goal_mask);
-        let translation_success = stopped && trans <= TRANSLATION_TOLERANCE_M;
-        let ep = EpisodeResult {
-            start: *start,
-            steps: actions.len(),
-            stopped,
-            final_error: [e.x, e.y, e.yaw.to_degrees()],
-            translation_error_m: trans,
-            yaw_error_deg: yaw,
-            d_com_px: d_com,
-            translation_success,
-            edge_alignment: translation_success && yaw <= YAW_TOLERANCE_DEG,
-            object_alignment: translation_success && d_com.is_some_and(|d| d <= tau),
-            path,
-            actions,
-        };
-        eprintln!(
-            "sim rollout: {}/{} r {} angle {} heading {}: {} steps, {}, error {:.3} m {:.1}°, edge {}, object {}",
-            k + 1,
-            opts.starts.len(),
-            start.radius,
-            start.angle_deg,
-            start.heading_deg,
-            ep.steps,
-            if ep.stopped { "stopped" } else { "step limit" },
-            trans,
-            yaw,
-            ep.edge_alignment,
-            ep.object_alignment
+        let d_com = com_distance(&final_mask, &self.goal_mask);
+        Ok(EpisodeResult::score(*start, path, actions, stopped, collision, pose.relative_to(&goal), d_com, self.tau))
+    }
+}
+
+/// A progress bar over `n` items with ETA (hidden when `show` is false).
+pub fn progress_bar(n: usize, show: bool, what: &str) -> indicatif::ProgressBar {
+    let pb = if show { indicatif::ProgressBar::new(n as u64) } else { indicatif::ProgressBar::hidden() };
+    let template = format!("{what} [{{bar:30}}] {{pos}}/{{len}} {{msg}} ETA {{eta}}");
+    pb.set_style(indicatif::ProgressStyle::with_template(&template).expect("template").progress_chars("=> "));
+    pb
+}
+
+/// One line through the bar, or on stderr when it is hidden.
+pub fn say(pb: &indicatif::ProgressBar, msg: String) {
+    if pb.is_hidden() { eprintln!("{msg}") } else { pb.println(msg) }
+}
+
+/// tau_CoM for `opts`: given, from the dataset's record, or computed.
+fn tau_for(opts: &RolloutOptions, scene: &Scene) -> Result<f64> {
+    match (opts.tau_com, &opts.dataset) {
+        (Some(t), _) if t.is_finite() && t > 0.0 => Ok(t),
+        (Some(t), _) => Err(Error::Input(format!("--tau-com {t}: expected a positive number of pixels"))),
+        (None, Some(d)) => tau_from_dataset(d),
+        (None, None) => {
+            eprintln!("sim rollout: computing tau_CoM from the expert's 715 training trajectories (pass --tau-com or --dataset to skip)");
+            tau_com_from_training(scene)
+        }
+    }
+}
+
+/// Runs every episode; writes `rollouts.json`, `table.txt` and `paths.png` to `out`; returns the JSON.
+pub fn rollout(opts: &RolloutOptions, device: &burn::tensor::Device) -> Result<Value> {
+    let started = Instant::now();
+    let scene = Scene::load(&opts.scene)?;
+    if opts.perturb.touches_mask() && matches!(opts.driver, Driver::Policy { perception: Perception::Models, .. }) {
+        return Err(Error::Input("--perturb mask-drop / box-jitter perturb the ground-truth mask: use them with --perception ground-truth".into()));
+    }
+    let tau = tau_for(opts, &scene)?;
+    let course = Course::new(&scene, tau, opts.max_steps, opts.perturb, opts.seed, opts.collisions)?;
+    std::fs::create_dir_all(&opts.out).map_err(|e| Error::io(&opts.out, e))?;
+    let mut pilot = Pilot::load(&opts.driver, &scene, device)?;
+
+    let pb = progress_bar(opts.starts.len(), opts.progress, "sim rollout");
+    let (mut steps_total, mut render_s) = (0usize, 0.0f64);
+    let mut episodes = Vec::new();
+    for (k, start) in opts.starts.iter().enumerate() {
+        let t = Instant::now();
+        let ep = course.episode(&mut pilot, k, start, &mut |_| Ok(()))?;
+        render_s += t.elapsed().as_secs_f64();
+        steps_total += ep.steps;
+        say(
+            &pb,
+            format!(
+                "sim rollout: {}/{} r {} angle {} heading {}: {} steps, {}, error {:.3} m {:.1}°, edge {}, object {}",
+                k + 1,
+                opts.starts.len(),
+                start.radius,
+                start.angle_deg,
+                start.heading_deg,
+                ep.steps,
+                match (ep.collision, ep.stopped) {
+                    (Some(h), _) => format!("collided with {h}"),
+                    (None, true) => "stopped".into(),
+                    (None, false) => "step limit".into(),
+                },
+                ep.translation_error_m,
+                ep.yaw_error_deg,
+                ep.edge_alignment,
+                ep.object_alignment
+            ),
         );
+        pb.inc(1);
         episodes.push(ep);
     }
+    pb.finish_and_clear();
 
-    let n = episodes.len().max(1) as f64;
-    let count = |f: fn(&EpisodeResult) -> bool| episodes.iter().filter(|&e| f(e)).count();
-    let (ts, ea, oa, st) = (count(|e| e.translation_success), count(|e| e.edge_alignment), count(|e| e.object_alignment), count(|e| e.stopped));
-    let mean = |f: fn(&EpisodeResult) -> f64| episodes.iter().map(f).sum::<f64>() / n;
     let (driver, perception, weights) = match &opts.driver {
         Driver::Expert => ("expert", Value::Null, Value::Null),
-        Driver::Policy { weights, perception, .. } => (
-            "policy",
-            json!(match perception {
-                Perception::Models => "models",
-                Perception::GroundTruth => "ground-truth",
-            }),
-            json!(weights.display().to_string()),
-        ),
+        Driver::Policy { weights, perception, .. } => ("policy", json!(perception.name()), json!(weights.display().to_string())),
     };
-    let steps_total: usize = episodes.iter().map(|e| e.steps).sum();
-    let summary = json!({
+    let mut summary = json!({
         "scene": scene.path.display().to_string(),
         "driver": driver,
         "perception": perception,
         "weights": weights,
         "max_steps": opts.max_steps,
-        "tau_com_px": tau,
-        "episodes": episodes.len(),
-        "translation_success": ts,
-        "edge_alignment": ea,
-        "object_alignment": oa,
-        "stopped": st,
-        "translation_success_rate": ts as f64 / n,
-        "edge_alignment_rate": ea as f64 / n,
-        "object_alignment_rate": oa as f64 / n,
-        "mean_steps": mean(|e| e.steps as f64),
-        "mean_translation_error_m": mean(|e| e.translation_error_m),
-        "mean_yaw_error_deg": mean(|e| e.yaw_error_deg),
-        "render_ms_per_step": if renders > 0 { render_s * 1e3 / renders as f64 } else { 0.0 },
-        "driver_ms_per_step": if steps_total > 0 { policy_s * 1e3 / steps_total as f64 } else { 0.0 },
-        "seconds": started.elapsed().as_secs_f64(),
+        "perturb": opts.perturb.label(),
+        "collisions_checked": opts.collisions,
     });
-    let table = table(&episodes, &summary);
+    let totals = metrics::totals(&episodes, tau);
+    for (k, v) in totals.as_object().expect("object") {
+        summary[k] = v.clone();
+    }
+    summary["ms_per_step"] = json!(if steps_total > 0 { render_s * 1e3 / steps_total as f64 } else { 0.0 });
+    summary["seconds"] = json!(started.elapsed().as_secs_f64());
+    let table = metrics::table(&episodes, &summary);
     let mut full = summary.clone();
     full["per_start"] = serde_json::to_value(&episodes).expect("json");
     crate::train::write_atomic(&opts.out.join("rollouts.json"), serde_json::to_string_pretty(&full).expect("json").as_bytes())?;
@@ -317,40 +375,6 @@ pub fn rollout(opts: &RolloutOptions, device: &burn::tensor::Device) -> Result<V
     super::plot::paths_png(&opts.out.join("paths.png"), &scene, &episodes)?;
     print!("{table}");
     Ok(summary)
-}
-
-/// The per-start table and the totals.
-fn table(episodes: &[EpisodeResult], s: &Value) -> String {
-    let mut t = String::from("radius  angle  heading  steps  stopped  err_m   yaw_deg  d_com_px  trans  edge  object\n");
-    let yn = |b: bool| if b { "yes" } else { "no" };
-    for e in episodes {
-        t.push_str(&format!(
-            "{:>6.2} {:>6.0} {:>8.0} {:>6} {:>8} {:>6.3} {:>9.1} {:>9} {:>6} {:>5} {:>7}\n",
-            e.start.radius,
-            e.start.angle_deg,
-            e.start.heading_deg,
-            e.steps,
-            yn(e.stopped),
-            e.translation_error_m,
-            e.yaw_error_deg,
-            e.d_com_px.map_or("-".to_string(), |d| format!("{d:.1}")),
-            yn(e.translation_success),
-            yn(e.edge_alignment),
-            yn(e.object_alignment)
-        ));
-    }
-    let n = episodes.len();
-    let pct = |k: &str| format!("{}/{n} ({:.1}%)", s[k], s[&format!("{k}_rate")].as_f64().unwrap_or(0.0) * 100.0);
-    t.push_str(&format!(
-        "total: translation {}, edge alignment {}, object alignment {} (tau_CoM {:.1} px), stopped {}/{n}, mean steps {:.1}\n",
-        pct("translation_success"),
-        pct("edge_alignment"),
-        pct("object_alignment"),
-        s["tau_com_px"].as_f64().unwrap_or(f64::NAN),
-        s["stopped"],
-        s["mean_steps"].as_f64().unwrap_or(0.0)
-    ));
-    t
 }
 
 /// Parses `--starts`: `eval` (the 49), `train` (the 715), or `R:A:H;R:A:H;...` (metres, degrees).

@@ -229,15 +229,25 @@ impl Texture {
     }
 
     /// Bilinear sample at texture coordinates (u right, v down; 1 = one copy), wrapping.
+    ///
+    /// Integer arithmetic for the wrap and the floor: `f32::rem_euclid` and `floor` are libm
+    /// calls on baseline x86-64 (no SSE4.1 `roundps`), and were a fifth of a render's time.
     #[inline]
     pub fn sample(&self, u: f32, v: f32) -> [f32; 3] {
-        let x = u.rem_euclid(1.0) * self.width as f32 - 0.5;
-        let y = v.rem_euclid(1.0) * self.height as f32 - 0.5;
-        let (x0, y0) = (x.floor(), y.floor());
-        let (fx, fy) = (x - x0, y - y0);
-        let wrap = |i: f32, n: usize| (i as i64).rem_euclid(n as i64) as usize;
-        let (xa, xb) = (wrap(x0, self.width), wrap(x0 + 1.0, self.width));
-        let (ya, yb) = (wrap(y0, self.height), wrap(y0 + 1.0, self.height));
+        /// `(floor(t), t - floor(t))` for |t| < 2^31, without a libm call.
+        #[inline(always)]
+        fn split(t: f32) -> (i64, f32) {
+            let i = t as i64; // towards zero
+            let i = if (i as f32) > t { i - 1 } else { i };
+            (i, t - i as f32)
+        }
+        let (w, h) = (self.width as i64, self.height as i64);
+        // Texel space of one copy; far-away copies (|u| in the millions) wrap first.
+        let fold = |t: f32| if t.abs() < 1.0e6 { t } else { t - (t as i64) as f32 };
+        let (xi, fx) = split(fold(u) * self.width as f32 - 0.5);
+        let (yi, fy) = split(fold(v) * self.height as f32 - 0.5);
+        let (xa, xb) = (xi.rem_euclid(w) as usize, (xi + 1).rem_euclid(w) as usize);
+        let (ya, yb) = (yi.rem_euclid(h) as usize, (yi + 1).rem_euclid(h) as usize);
         let t = |x: usize, y: usize| self.data[y * self.width + x];
         let (a, b, c, d) = (t(xa, ya), t(xb, ya), t(xa, yb), t(xb, yb));
         let mut out = [0.0; 3];
@@ -278,7 +288,7 @@ pub struct Triangle {
 pub const TARGET_ID: u8 = 1;
 
 /// A robot pose on the floor: metres and radians.
-#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct Pose {
     /// Metres.
     pub x: f64,
@@ -303,6 +313,8 @@ pub struct Scene {
     pub goal: Pose,
     /// Floor footprints of the objects (x1, y1, x2, y2, object id), for the top-down plot.
     pub footprints: Vec<([f64; 4], u8)>,
+    /// The objects' oriented footprints, for collisions (the target first).
+    pub obstacles: Vec<super::collision::Obstacle>,
 }
 
 fn rgb(c: [u8; 3]) -> [f32; 3] {
@@ -514,6 +526,7 @@ impl Scene {
 
         // Objects.
         let mut footprints = Vec::new();
+        let mut obstacles = Vec::new();
         let objects = std::iter::once(&spec.target).chain(&spec.distractors);
         for (k, o) in objects.enumerate() {
             let field = if k == 0 { "target".to_string() } else { format!("distractors[{}]", k - 1) };
@@ -552,6 +565,21 @@ impl Scene {
                 [o.position[0] + cy * x - s * y, o.position[1] + s * x + cy * y, z]
             };
             let mut fp = [f64::INFINITY, f64::INFINITY, f64::NEG_INFINITY, f64::NEG_INFINITY];
+            // The footprint in the object's own frame (scaled, not yet turned).
+            let mut own = fp;
+            for (p, _) in &mesh.tris {
+                for q in p {
+                    let (x, y) = (q[0] * o.scale[0], q[1] * o.scale[1]);
+                    own = [own[0].min(x), own[1].min(y), own[2].max(x), own[3].max(y)];
+                }
+            }
+            let (lx, ly) = ((own[0] + own[2]) / 2.0, (own[1] + own[3]) / 2.0);
+            obstacles.push(super::collision::Obstacle {
+                center: [o.position[0] + cy * lx - s * ly, o.position[1] + s * lx + cy * ly],
+                half: [(own[2] - own[0]) / 2.0, (own[3] - own[1]) / 2.0],
+                yaw: o.yaw_deg.to_radians(),
+                object: id,
+            });
             for ((p, uv), part) in mesh.tris.iter().zip(&mesh.part) {
                 let p = p.map(place);
                 for q in &p {
@@ -563,7 +591,7 @@ impl Scene {
         }
         let g = spec.goal;
         let goal = Pose { x: g.x, y: g.y, yaw: g.yaw_deg.to_radians() };
-        Ok(Scene { path, spec, triangles, materials, goal, footprints })
+        Ok(Scene { path, spec, triangles, materials, goal, footprints, obstacles })
     }
 
     /// The prompt (`target_object.txt`).

@@ -164,11 +164,7 @@ fn plan(dataset: &Path) -> Result<(String, Vec<TrajectoryPlan>)> {
 }
 
 fn jpeg(path: &Path, img: &image::RgbImage) -> Result<()> {
-    let mut bytes = Vec::new();
-    image::codecs::jpeg::JpegEncoder::new_with_quality(&mut bytes, 85)
-        .encode_image(img)
-        .map_err(|e| Error::Input(format!("{}: cannot encode JPEG: {e}", path.display())))?;
-    write_atomic(path, &bytes)
+    write_atomic(path, &crate::pipeline::views::encode_jpeg(img, 85, path)?)
 }
 
 const OWN: Rgb<u8> = Rgb([0, 220, 0]);

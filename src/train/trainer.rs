@@ -219,35 +219,11 @@ fn install_sigint() {
 #[cfg(not(unix))]
 fn install_sigint() {}
 
-/// splitmix64 stream.
-struct SplitMix(u64);
-
-impl SplitMix {
-    fn next(&mut self) -> u64 {
-        self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
-        let mut z = self.0;
-        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-        z ^ (z >> 31)
-    }
-
-    /// Uniform in `0..n` (Lemire's multiply-shift with rejection: unbiased).
-    fn below(&mut self, n: u64) -> u64 {
-        let threshold = n.wrapping_neg() % n;
-        loop {
-            let m = (self.next() as u128) * (n as u128);
-            if (m as u64) >= threshold {
-                return (m >> 64) as u64;
-            }
-        }
-    }
-}
-
 /// The sample order of epoch `epoch` (0-based): a Fisher-Yates shuffle seeded by (seed, epoch).
 pub fn epoch_order(n: usize, seed: u64, epoch: u32, shuffle: bool) -> Vec<u32> {
     let mut order: Vec<u32> = (0..n as u32).collect();
     if shuffle {
-        let mut rng = SplitMix(seed ^ (epoch as u64 + 1).wrapping_mul(0xD1B5_4A32_D192_ED03));
+        let mut rng = crate::rng::SplitMix64(seed ^ (epoch as u64 + 1).wrapping_mul(0xD1B5_4A32_D192_ED03));
         for i in (1..n).rev() {
             let j = rng.below(i as u64 + 1) as usize;
             order.swap(i, j);
