@@ -38,5 +38,65 @@ fn bench(c: &mut Criterion) {
     g.finish();
 }
 
-criterion_group!(benches, bench);
+/// The score decoder's training products at batch 32 (released size): forward `X W` (m 32),
+/// backward `dY Wᵀ` (m 32) and `Xᵀ dY` (k 32); (name, m, k, n).
+pub const TRAIN_SHAPES: [(&str, usize, usize, usize); 6] = [
+    ("fwd_fc1", 32, 8192, 1024),
+    ("fwd_box", 32, 512, 4096),
+    ("fwd_trunk", 32, 1024, 1024),
+    ("dx_fc1_box_half", 32, 1024, 4096),
+    ("dw_fc1", 8192, 32, 1024),
+    ("dw_box", 512, 32, 4096),
+];
+
+/// lastmeter's GEMM with the B panels packed inside the timed loop (training's weights change
+/// every step), against the `gemm` crate on the row-major operands, as the training step uses it.
+fn bench_train(c: &mut Criterion) {
+    let mut g = c.benchmark_group("gemm_train");
+    for (name, m, k, n) in TRAIN_SHAPES {
+        let a: Vec<f32> = (0..m * k).map(|i| ((i * 7919) % 1000) as f32 * 1e-3 - 0.5).collect();
+        let w: Vec<f32> = (0..k * n).map(|i| ((i * 104_729) % 1000) as f32 * 1e-3 - 0.5).collect();
+        let mut out = vec![0.0f32; m * n];
+        g.throughput(Throughput::Elements(2 * (m * k * n) as u64));
+        g.sample_size(20);
+        g.bench_function(format!("{name}_lastmeter_pack_and_gemm"), |bch| {
+            bch.iter(|| {
+                let b = PackedB::from_kn(&w, k, n, n);
+                gemm(&a, k, m, &b, &mut out, n, &Epilogue::bias(None))
+            })
+        });
+        g.bench_function(format!("{name}_gemm_crate"), |bch| {
+            bch.iter(|| {
+                // SAFETY: row-major operands of exactly these shapes; C does not alias them.
+                unsafe {
+                    gemm::gemm(
+                        m, n, k, out.as_mut_ptr(), 1, n as isize, false, a.as_ptr(), 1, k as isize, w.as_ptr(), 1, n as isize, 1.0, 1.0, false, false,
+                        false, gemm::Parallelism::Rayon(rayon::current_num_threads()),
+                    )
+                }
+            })
+        });
+        g.bench_function(format!("{name}_gemm_crate_split_n"), |bch| {
+            let t = rayon::current_num_threads();
+            let cols = n.div_ceil(t).div_ceil(16) * 16;
+            let (cp, ap, wp) = (out.as_mut_ptr() as usize, a.as_ptr() as usize, w.as_ptr() as usize);
+            bch.iter(|| {
+                use rayon::prelude::*;
+                (0..n.div_ceil(cols)).into_par_iter().for_each(|i| {
+                    let (j0, nn) = (i * cols, cols.min(n - i * cols));
+                    // SAFETY: as above; each task writes its own columns of C.
+                    unsafe {
+                        gemm::gemm(
+                            m, nn, k, (cp as *mut f32).add(j0), 1, n as isize, false, ap as *const f32, 1, k as isize, (wp as *const f32).add(j0), 1,
+                            n as isize, 1.0, 1.0, false, false, false, gemm::Parallelism::None,
+                        )
+                    }
+                })
+            })
+        });
+    }
+    g.finish();
+}
+
+criterion_group!(benches, bench, bench_train);
 criterion_main!(benches);

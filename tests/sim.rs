@@ -293,3 +293,100 @@ fn closed_loop_collect_extract_train_rollout() {
     assert!(table.contains("total:"), "{table}");
     assert!(out.join("paths.png").is_file());
 }
+
+/// `sim experiment` on a tiny configuration: every stage runs once, a second run skips them all,
+/// a changed setting is refused naming it, and the report holds each row.
+#[test]
+fn experiment_runs_resumes_and_refuses_changed_settings() {
+    let tmp = common::tempdir();
+    let out = tmp.path().join("exp");
+    let weights = common::fixture_root("e2e").join("weights");
+    let args = |epochs: &str| {
+        vec![
+            "sim".to_string(),
+            "experiment".into(),
+            "--weights".into(),
+            s(&weights).into(),
+            "--out".into(),
+            s(&out).into(),
+            "--subset".into(),
+            "4".into(),
+            "--val-every-nth".into(),
+            "2".into(),
+            "--epochs".into(),
+            epochs.into(),
+            "--val-every".into(),
+            "1".into(),
+            "--eval-starts".into(),
+            "1:0:0".into(),
+            "--max-steps".into(),
+            "3".into(),
+            "--dagger".into(),
+            "1".into(),
+            "--dagger-epochs".into(),
+            "1".into(),
+            "--dagger-starts".into(),
+            "1".into(),
+            "--perturb".into(),
+            "light=0.5".into(),
+        ]
+    };
+    let run = |a: Vec<String>| lastmeter(&a.iter().map(String::as_str).collect::<Vec<_>>());
+    let (ok, stdout, err) = run(args("2"));
+    assert!(ok, "experiment: {err}");
+    let summary: Value = serde_json::from_str(stdout.trim()).unwrap();
+    let rows: Vec<&str> = summary["rows"].as_array().unwrap().iter().map(|r| r["row"].as_str().unwrap()).collect();
+    assert_eq!(rows, ["expert", "bc", "bc+light=0.5", "dagger-1", "dagger-1+light=0.5"], "{stdout}");
+    let report = std::fs::read_to_string(out.join("report.md")).unwrap();
+    for part in ["## Results", "| expert | expert | default |", "## Training", "## Failures", "## Stages", "## Settings"] {
+        assert!(report.contains(part), "report.md lacks {part:?}:\n{report}");
+    }
+    for f in ["train/curves.png", "rollouts/bc/paths.png", "report.json", "dagger/1/emb/goal.safetensors"] {
+        assert!(out.join(f).is_file(), "{f}");
+    }
+    // The held-out trajectories are not trained on.
+    let (train, val) = (digit_dirs(&out.join("split/train")), digit_dirs(&out.join("split/val")));
+    assert_eq!((train.len(), val.len()), (2, 2));
+    assert!(train.iter().all(|t| !val.contains(t)));
+    // One state per DAgger trajectory, labelled by the expert.
+    for t in digit_dirs(&out.join("dagger/1/data")) {
+        assert_eq!(loadtxt(&out.join("dagger/1/data").join(&t).join("actions.csv")).len(), 1);
+    }
+    let before = std::fs::read(out.join("manifest.json")).unwrap();
+
+    let (ok, _, err) = run(args("2"));
+    assert!(ok, "second run: {err}");
+    assert!(err.contains("stage train: done earlier"), "{err}");
+    assert!(!err.contains("stage train\n"), "{err}");
+    let after: Value = serde_json::from_slice(&std::fs::read(out.join("manifest.json")).unwrap()).unwrap();
+    let before: Value = serde_json::from_slice(&before).unwrap();
+    assert_eq!(after["stages"], before["stages"], "a skipped run changes no stage record");
+
+    let (ok, _, err) = run(args("3"));
+    assert!(!ok, "changed epochs must be refused");
+    assert!(err.contains("stage `train`") && err.contains("epochs: was 2, now 3"), "{err}");
+}
+
+#[test]
+fn rollout_options_are_checked() {
+    let tmp = common::tempdir();
+    let out = tmp.path().join("r");
+    for (bad, words) in [("fog=1", "unknown perturbation"), ("light=nan", "not a finite number"), ("mask-drop=2", "out of range")] {
+        let (ok, _, err) = lastmeter(&["sim", "rollout", "--policy", "expert", "--out", s(&out), "--tau-com", "40", "--perturb", bad]);
+        assert!(!ok && err.contains(words), "--perturb {bad}: {err}");
+    }
+    let (ok, _, err) = lastmeter(&["sim", "rollout", "--policy", "expert", "--out", s(&out), "--tau-com", "nan"]);
+    assert!(!ok && err.contains("--tau-com"), "{err}");
+    // An earlier rollout is kept unless --force replaces it.
+    let run = |extra: &[&str]| {
+        let mut a = vec!["sim", "rollout", "--policy", "expert", "--out", s(&out), "--tau-com", "40", "--starts", "1:0:0", "--max-steps", "2"];
+        a.extend_from_slice(extra);
+        lastmeter(&a)
+    };
+    assert!(run(&[]).0);
+    let before = std::fs::read(out.join("rollouts.json")).unwrap();
+    let (ok, _, err) = run(&[]);
+    assert!(!ok && err.contains("--force"), "{err}");
+    assert_eq!(std::fs::read(out.join("rollouts.json")).unwrap(), before);
+    assert!(run(&["--force"]).0);
+}

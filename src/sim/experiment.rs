@@ -189,22 +189,11 @@ pub fn tree_identity(dir: &Path) -> Result<Value> {
 
 /// A scene's identity: its file and every asset it names, by content.
 pub fn scene_identity(scene: &Scene) -> Result<Value> {
-    let dir = scene.path.parent().map(Path::to_path_buf).unwrap_or_default();
-    let spec = &scene.spec;
-    let mut files: Vec<String> = spec.room.floor_texture.iter().chain(&spec.room.wall_textures).cloned().collect();
-    for o in std::iter::once(&spec.target).chain(&spec.distractors) {
-        if !o.mesh.starts_with("builtin:") {
-            files.push(o.mesh.clone());
-        }
-        files.extend(o.texture.clone());
+    let mut files = BTreeMap::new();
+    for (name, bytes) in scene.files()? {
+        files.insert(name, json!(format!("{:x}", Sha256::digest(&bytes))));
     }
-    files.sort();
-    files.dedup();
-    let mut assets = BTreeMap::new();
-    for f in files {
-        assets.insert(f.clone(), json!(file_sha256(&dir.join(&f))?));
-    }
-    Ok(json!({"file": scene.path.display().to_string(), "sha256": file_sha256(&scene.path)?, "assets": assets}))
+    Ok(json!({"scene": scene.path.display().to_string(), "sha256": files}))
 }
 
 /// The lines naming where two keys differ (`a` recorded, `b` now).
@@ -476,6 +465,8 @@ impl Experiment {
                 seed: x.args.seed,
                 collisions: x.collisions(),
                 progress: x.progress,
+                // An interrupted stage's partial output is replaced.
+                force: true,
             };
             rollout::rollout(&opts, &x.device)
         })?;
@@ -778,8 +769,11 @@ impl SettingsView {
     }
 }
 
-/// A scene's short name: its directory's name (`default`, `lab`), else the file stem.
+/// A scene's short name: a bundled one's (`default`, `lab`), its directory's, else the file stem.
 fn scene_name(path: &Path) -> String {
+    if let Some(n) = path.to_string_lossy().strip_prefix("builtin:") {
+        return n.to_string();
+    }
     let stem = path.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_default();
     match (stem.as_str(), path.parent().and_then(Path::file_name)) {
         ("scene", Some(d)) => d.to_string_lossy().into_owned(),

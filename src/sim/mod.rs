@@ -138,6 +138,9 @@ pub struct RolloutArgs {
     /// Do not end episodes when Spot's footprint hits a wall or an object.
     #[arg(long)]
     pub no_collisions: bool,
+    /// Replace an earlier rollout in --out.
+    #[arg(long)]
+    pub force: bool,
     /// Compute device: cpu or wgpu.
     #[arg(long, default_value = "cpu")]
     pub device: String,
@@ -191,6 +194,7 @@ pub fn run(cmd: SimCommand) -> Result<()> {
                 seed: a.seed,
                 collisions: !a.no_collisions,
                 progress: std::io::IsTerminal::is_terminal(&std::io::stderr()),
+                force: a.force,
             };
             let summary = rollout::rollout(&opts, &device)?;
             eprintln!("{summary}");

@@ -101,6 +101,8 @@ pub struct RolloutOptions {
     pub collisions: bool,
     /// Draw a progress bar (on a terminal).
     pub progress: bool,
+    /// Replace an earlier rollout in `out` (otherwise a non-empty `out` is refused).
+    pub force: bool,
 }
 
 /// Views the policy sees: the render through JPEG, as collected datasets store them.
@@ -308,6 +310,12 @@ pub fn rollout(opts: &RolloutOptions, device: &burn::tensor::Device) -> Result<V
     let scene = Scene::load(&opts.scene)?;
     if opts.perturb.touches_mask() && matches!(opts.driver, Driver::Policy { perception: Perception::Models, .. }) {
         return Err(Error::Input("--perturb mask-drop / box-jitter perturb the ground-truth mask: use them with --perception ground-truth".into()));
+    }
+    if !opts.force && std::fs::read_dir(&opts.out).is_ok_and(|mut d| d.next().is_some()) {
+        return Err(Error::Input(format!("--out {}: not empty (an earlier rollout?); choose another directory or pass --force to replace it", opts.out.display())));
+    }
+    if opts.out.is_file() {
+        return Err(Error::Input(format!("--out {}: is a file; expected a directory", opts.out.display())));
     }
     let tau = tau_for(opts, &scene)?;
     let course = Course::new(&scene, tau, opts.max_steps, opts.perturb, opts.seed, opts.collisions)?;

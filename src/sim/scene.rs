@@ -1,8 +1,10 @@
 //! The scene file (JSON) and what it builds: a textured room, the target object, distractors,
 //! the cameras and the goal pose.
 //!
-//! A scene is one JSON file plus the assets it names (paths relative to the file). The bundled
-//! default is `assets/sim/default/scene.json` ([`default_scene_path`]). Every field but `target`
+//! A scene is one JSON file plus the assets it names (paths relative to the file). Two scenes
+//! are inside the binary, so the simulator runs without the source tree: `builtin:default`
+//! (`assets/sim/default/`, the default [`default_scene_path`]) and `builtin:lab`
+//! (`assets/sim/lab/`). Every field but `target`
 //! has a default, so `{"target": {"mesh": "builtin:chair"}}` is a complete scene; unknown fields
 //! are errors (a typo must not silently fall back to a default).
 //!
@@ -20,9 +22,73 @@ use serde::Deserialize;
 use crate::error::{Error, Result};
 use crate::pipeline::views::{VIEW_HEIGHT, VIEW_WIDTH};
 
-/// `assets/sim/default/scene.json` in the source tree: the bundled default scene.
+/// The `--scene` of the bundled default scene.
+pub const DEFAULT_SCENE: &str = "builtin:default";
+
+/// The bundled scenes: name, then each file (the scene file first) and its bytes.
+type BundledScene = (&'static str, &'static [(&'static str, &'static [u8])]);
+
+macro_rules! bundled {
+    ($dir:literal: $($file:literal),* $(,)?) => {
+        &[$(($file, include_bytes!(concat!(env!("CARGO_MANIFEST_DIR"), "/assets/sim/", $dir, "/", $file)) as &[u8])),*]
+    };
+}
+
+const BUNDLED: [BundledScene; 2] = [
+    ("default", bundled!("default": "scene.json", "floor.jpg", "wall_astronaut.jpg", "wall_cat.jpg", "wall_coffee.jpg", "wall_rocket.jpg")),
+    (
+        "lab",
+        bundled!("lab": "scene.json", "chair.obj", "chair_wood.jpg", "floor_planks.jpg", "wall_brick.jpg", "wall_panels.jpg", "wall_poster.jpg", "wall_stripes.jpg"),
+    ),
+];
+
+/// `builtin:default`: the bundled default scene (inside the binary).
 pub fn default_scene_path() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("assets").join("sim").join("default").join("scene.json")
+    PathBuf::from(DEFAULT_SCENE)
+}
+
+/// Where a scene's files come from: a directory, or the binary.
+#[derive(Debug, Clone)]
+enum Source {
+    Dir(PathBuf),
+    Bundled(&'static [(&'static str, &'static [u8])]),
+}
+
+impl Source {
+    /// The source of a `--scene` value, and the scene file's name in it.
+    fn of(path: &Path) -> Result<(Source, String)> {
+        let s = path.to_string_lossy();
+        if let Some(name) = s.strip_prefix("builtin:") {
+            let names: Vec<String> = BUNDLED.iter().map(|(n, _)| format!("builtin:{n}")).collect();
+            let files = BUNDLED.iter().find(|(n, _)| *n == name).map(|(_, f)| *f).ok_or_else(|| {
+                Error::Input(format!("--scene {s}: no such bundled scene (bundled: {}; or the path of a scene file)", names.join(", ")))
+            })?;
+            return Ok((Source::Bundled(files), files[0].0.to_string()));
+        }
+        let dir = path.parent().map(Path::to_path_buf).unwrap_or_default();
+        let file = path.file_name().map(|f| f.to_string_lossy().into_owned()).unwrap_or_default();
+        Ok((Source::Dir(dir), file))
+    }
+
+    /// A file's bytes; `label` names it in errors.
+    fn read(&self, name: &str, label: &Path) -> Result<Vec<u8>> {
+        match self {
+            Source::Dir(d) => std::fs::read(d.join(name)).map_err(|e| Error::io(label, e)),
+            Source::Bundled(files) => files
+                .iter()
+                .find(|(n, _)| *n == name)
+                .map(|(_, b)| b.to_vec())
+                .ok_or_else(|| Error::io(label, std::io::Error::new(std::io::ErrorKind::NotFound, "not a file of this bundled scene"))),
+        }
+    }
+
+    /// How errors name `name`: its path, or `builtin:SCENE/NAME`.
+    fn label(&self, scene: &Path, name: &str) -> PathBuf {
+        match self {
+            Source::Dir(d) => d.join(name),
+            Source::Bundled(_) => PathBuf::from(format!("{}/{name}", scene.display())),
+        }
+    }
 }
 
 /// The file as written.
@@ -220,7 +286,12 @@ impl Texture {
     /// Loads a JPEG or PNG.
     pub fn load(path: &Path) -> Result<Self> {
         let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
-        let img = image::load_from_memory(&bytes).map_err(|e| Error::Input(format!("{}: cannot decode the texture (JPEG or PNG): {e}", path.display())))?.to_rgb8();
+        Self::decode(&bytes, path)
+    }
+
+    /// Decodes a JPEG or PNG; `path` names it in errors.
+    pub fn decode(bytes: &[u8], path: &Path) -> Result<Self> {
+        let img = image::load_from_memory(bytes).map_err(|e| Error::Input(format!("{}: cannot decode the texture (JPEG or PNG): {e}", path.display())))?.to_rgb8();
         if img.width() == 0 || img.height() == 0 {
             return Err(Error::Input(format!("{}: the texture is empty", path.display())));
         }
@@ -469,14 +540,40 @@ impl Scene {
     /// Reads and builds a scene file; every error names the file it is about.
     pub fn load(path: impl AsRef<Path>) -> Result<Self> {
         let path = path.as_ref().to_path_buf();
-        let text = std::fs::read_to_string(&path).map_err(|e| Error::io(&path, e))?;
-        let spec: SceneFile = serde_json::from_str(&text).map_err(|e| Error::Json { path: path.clone(), source: e })?;
-        Self::build(path, spec)
+        let (source, file) = Source::of(&path)?;
+        let bytes = source.read(&file, &path)?;
+        let spec: SceneFile = serde_json::from_slice(&bytes).map_err(|e| Error::Json { path: path.clone(), source: e })?;
+        Self::build_from(path, spec, source)
     }
 
     /// Builds a scene from its parsed file; `path` resolves the assets and names errors.
     pub fn build(path: PathBuf, spec: SceneFile) -> Result<Self> {
-        let dir = path.parent().map(Path::to_path_buf).unwrap_or_default();
+        let source = Source::of(&path)?.0;
+        Self::build_from(path, spec, source)
+    }
+
+    /// The scene file and every asset it names, with their bytes (what the scene is made of).
+    pub fn files(&self) -> Result<Vec<(String, Vec<u8>)>> {
+        let (source, file) = Source::of(&self.path)?;
+        let spec = &self.spec;
+        let mut names: Vec<String> = spec.room.floor_texture.iter().chain(&spec.room.wall_textures).cloned().collect();
+        for o in std::iter::once(&spec.target).chain(&spec.distractors) {
+            if !o.mesh.starts_with("builtin:") {
+                names.push(o.mesh.clone());
+            }
+            names.extend(o.texture.clone());
+        }
+        names.sort();
+        names.dedup();
+        let mut out = vec![(file.clone(), source.read(&file, &self.path)?)];
+        for n in names {
+            let label = source.label(&self.path, &n);
+            out.push((n.clone(), source.read(&n, &label)?));
+        }
+        Ok(out)
+    }
+
+    fn build_from(path: PathBuf, spec: SceneFile, source: Source) -> Result<Self> {
         let bad = |field: &str, msg: String| Error::config(&path, field, msg);
         let c = &spec.camera;
         if (c.width, c.height) != (VIEW_WIDTH, VIEW_HEIGHT) {
@@ -492,7 +589,10 @@ impl Scene {
         if spec.prompt.trim().is_empty() {
             return Err(bad("prompt", "is empty".into()));
         }
-        let texture = |name: &str| -> Result<Arc<Texture>> { Ok(Arc::new(Texture::load(&dir.join(name))?)) };
+        let texture = |name: &str| -> Result<Arc<Texture>> {
+            let label = source.label(&path, name);
+            Ok(Arc::new(Texture::decode(&source.read(name, &label)?, &label)?))
+        };
         let mut materials = Vec::new();
         let mut triangles = Vec::new();
         let add_material = |m: Material, materials: &mut Vec<Material>| {
@@ -539,13 +639,14 @@ impl Scene {
                     return Err(bad(&field, format!("unknown mesh {s:?}: builtin:chair, builtin:table, builtin:box or an OBJ file")));
                 }
                 file => {
-                    let p = dir.join(file);
+                    let p = source.label(&path, file);
                     let y_up = match o.up.as_str() {
                         "y" => true,
                         "z" => false,
                         u => return Err(bad(&field, format!("up is {u:?}, expected \"y\" or \"z\""))),
                     };
-                    let text = std::fs::read_to_string(&p).map_err(|e| Error::io(&p, e))?;
+                    let bytes = source.read(file, &p)?;
+                    let text = String::from_utf8(bytes).map_err(|_| Error::Input(format!("{}: not a text (OBJ) file", p.display())))?;
                     Mesh::parse_obj(&p, &text, y_up)?
                 }
             };
