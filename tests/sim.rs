@@ -348,9 +348,13 @@ fn experiment_runs_resumes_and_refuses_changed_settings() {
     let (train, val) = (digit_dirs(&out.join("split/train")), digit_dirs(&out.join("split/val")));
     assert_eq!((train.len(), val.len()), (2, 2));
     assert!(train.iter().all(|t| !val.contains(t)));
-    // One state per DAgger trajectory, labelled by the expert.
-    for t in digit_dirs(&out.join("dagger/1/data")) {
-        assert_eq!(loadtxt(&out.join("dagger/1/data").join(&t).join("actions.csv")).len(), 1);
+    // One state per DAgger trajectory, labelled by the expert (lastmeter's loader reads a
+    // one-line actions.csv; the reference's numpy.loadtxt would make it 1-D).
+    let states = digit_dirs(&out.join("dagger/1/data"));
+    assert!(!states.is_empty());
+    for t in states {
+        let text = std::fs::read_to_string(out.join("dagger/1/data").join(&t).join("actions.csv")).unwrap();
+        assert_eq!(text.lines().count(), 1, "{t}: {text:?}");
     }
     let before = std::fs::read(out.join("manifest.json")).unwrap();
 
@@ -377,6 +381,10 @@ fn rollout_options_are_checked() {
     }
     let (ok, _, err) = lastmeter(&["sim", "rollout", "--policy", "expert", "--out", s(&out), "--tau-com", "nan"]);
     assert!(!ok && err.contains("--tau-com"), "{err}");
+    let (ok, _, err) = lastmeter(&["sim", "rollout", "--policy", "expert", "--out", s(&out), "--tau-com", "40", "--starts", "5:0:0"]);
+    assert!(!ok && err.contains("outside the room"), "{err}");
+    let (ok, _, err) = lastmeter(&["sim", "render", "--out", s(&out), "--pose", "nan,0,0"]);
+    assert!(!ok && err.contains("finite"), "{err}");
     // An earlier rollout is kept unless --force replaces it.
     let run = |extra: &[&str]| {
         let mut a = vec!["sim", "rollout", "--policy", "expert", "--out", s(&out), "--tau-com", "40", "--starts", "1:0:0", "--max-steps", "2"];

@@ -127,6 +127,20 @@ mod tests {
         assert!(overlap(&a, &corners([1.2, 0.6], [0.5, 0.1], std::f64::consts::FRAC_PI_4)));
     }
 
+    /// The bundled scenes leave room for the task: the goal and every training and evaluation
+    /// start are free. (The expert's own path is not always: turning in place near the goal,
+    /// Spot's corner can reach the chair, which the rollouts count.)
+    #[test]
+    fn starts_in_the_bundled_scenes_are_free() {
+        for name in ["builtin:default", "builtin:lab"] {
+            let s = Scene::load(name).unwrap();
+            assert_eq!(hit_at(&s, &s.goal), None, "{name}: the goal");
+            for st in crate::sim::expert::training_starts().into_iter().chain(crate::sim::expert::evaluation_starts()) {
+                assert_eq!(hit_at(&s, &st.pose(&s.goal)), None, "{name}: start {st:?}");
+            }
+        }
+    }
+
     #[test]
     fn goal_and_starts_are_free_and_the_chair_is_not() {
         let s = scene();

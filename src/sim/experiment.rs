@@ -468,7 +468,9 @@ impl Experiment {
                 // An interrupted stage's partial output is replaced.
                 force: true,
             };
-            rollout::rollout(&opts, &x.device)
+            let (totals, table) = rollout::rollout(&opts, &x.device)?;
+            eprint!("{table}");
+            Ok(totals)
         })?;
         self.rows.push(Row {
             name: name.to_string(),

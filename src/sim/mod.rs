@@ -196,7 +196,8 @@ pub fn run(cmd: SimCommand) -> Result<()> {
                 progress: std::io::IsTerminal::is_terminal(&std::io::stderr()),
                 force: a.force,
             };
-            let summary = rollout::rollout(&opts, &device)?;
+            let (summary, table) = rollout::rollout(&opts, &device)?;
+            print!("{table}");
             eprintln!("{summary}");
             Ok(())
         }
@@ -209,7 +210,8 @@ pub fn run(cmd: SimCommand) -> Result<()> {
             let scene = Scene::load(&scene)?;
             let pose = match pose.as_deref() {
                 None => scene.goal,
-                Some(&[x, y, yaw]) => Pose { x, y, yaw: yaw.to_radians() },
+                Some(&[x, y, yaw]) if [x, y, yaw].iter().all(|v| v.is_finite()) => Pose { x, y, yaw: yaw.to_radians() },
+                Some(&[x, y, yaw]) => return Err(Error::Input(format!("--pose {x},{y},{yaw}: expected finite numbers (x,y,yaw_deg)"))),
                 Some(v) => return Err(Error::Input(format!("--pose: {} values, expected 3 (x,y,yaw_deg)", v.len()))),
             };
             std::fs::create_dir_all(&out).map_err(|e| Error::io(&out, e))?;

@@ -219,6 +219,7 @@ impl<'a> Course<'a> {
     /// calling `visit` at every state before the driver acts.
     pub fn episode(&self, pilot: &mut Pilot, index: usize, start: &Start, visit: &mut dyn FnMut(Visit) -> Result<()>) -> Result<EpisodeResult> {
         let (scene, goal) = (self.scene, self.scene.goal);
+        check_start(scene, start)?;
         let mut pose = start.pose(&goal);
         let mut path = vec![pose];
         let mut actions = Vec::new();
@@ -278,6 +279,16 @@ impl<'a> Course<'a> {
     }
 }
 
+/// Refuses a start outside the room.
+pub fn check_start(scene: &Scene, start: &Start) -> Result<()> {
+    let p = start.pose(&scene.goal);
+    let r = &scene.spec.room;
+    if r.min[0] < p.x && p.x < r.max[0] && r.min[1] < p.y && p.y < r.max[1] {
+        return Ok(());
+    }
+    Err(Error::Input(format!("start {start:?}: at ({:.2}, {:.2}), outside the room ({:?} .. {:?})", p.x, p.y, r.min, r.max)))
+}
+
 /// A progress bar over `n` items with ETA (hidden when `show` is false).
 pub fn progress_bar(n: usize, show: bool, what: &str) -> indicatif::ProgressBar {
     let pb = if show { indicatif::ProgressBar::new(n as u64) } else { indicatif::ProgressBar::hidden() };
@@ -304,8 +315,9 @@ fn tau_for(opts: &RolloutOptions, scene: &Scene) -> Result<f64> {
     }
 }
 
-/// Runs every episode; writes `rollouts.json`, `table.txt` and `paths.png` to `out`; returns the JSON.
-pub fn rollout(opts: &RolloutOptions, device: &burn::tensor::Device) -> Result<Value> {
+/// Runs every episode; writes `rollouts.json`, `table.txt` and `paths.png` to `out`; returns
+/// the totals' JSON and the table.
+pub fn rollout(opts: &RolloutOptions, device: &burn::tensor::Device) -> Result<(Value, String)> {
     let started = Instant::now();
     let scene = Scene::load(&opts.scene)?;
     if opts.perturb.touches_mask() && matches!(opts.driver, Driver::Policy { perception: Perception::Models, .. }) {
@@ -316,6 +328,9 @@ pub fn rollout(opts: &RolloutOptions, device: &burn::tensor::Device) -> Result<V
     }
     if opts.out.is_file() {
         return Err(Error::Input(format!("--out {}: is a file; expected a directory", opts.out.display())));
+    }
+    for st in &opts.starts {
+        check_start(&scene, st)?;
     }
     let tau = tau_for(opts, &scene)?;
     let course = Course::new(&scene, tau, opts.max_steps, opts.perturb, opts.seed, opts.collisions)?;
@@ -381,8 +396,7 @@ pub fn rollout(opts: &RolloutOptions, device: &burn::tensor::Device) -> Result<V
     crate::train::write_atomic(&opts.out.join("rollouts.json"), serde_json::to_string_pretty(&full).expect("json").as_bytes())?;
     crate::train::write_atomic(&opts.out.join("table.txt"), table.as_bytes())?;
     super::plot::paths_png(&opts.out.join("paths.png"), &scene, &episodes)?;
-    print!("{table}");
-    Ok(summary)
+    Ok((summary, table))
 }
 
 /// Parses `--starts`: `eval` (the 49), `train` (the 715), or `R:A:H;R:A:H;...` (metres, degrees).
@@ -398,8 +412,8 @@ pub fn parse_starts(s: &str) -> Result<Vec<Start>> {
             .split(':')
             .map(|x| x.trim().parse::<f64>().map_err(|_| Error::Input(format!("--starts: {item:?}: {x:?} is not a number (RADIUS:ANGLE:HEADING)"))))
             .collect::<Result<_>>()?;
-        if f.len() != 3 || f.iter().any(|x| !x.is_finite()) {
-            return Err(Error::Input(format!("--starts: {item:?}: expected RADIUS:ANGLE:HEADING (metres, degrees, degrees)")));
+        if f.len() != 3 || f.iter().any(|x| !x.is_finite()) || f[0] < 0.0 {
+            return Err(Error::Input(format!("--starts: {item:?}: expected RADIUS:ANGLE:HEADING (metres >= 0, degrees, degrees)")));
         }
         v.push(Start { radius: f[0], angle_deg: f[1], heading_deg: f[2] });
     }
