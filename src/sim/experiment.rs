@@ -72,27 +72,9 @@ pub struct ExperimentArgs {
     /// Training epochs.
     #[arg(long, default_value_t = 150)]
     pub epochs: u32,
-    /// Batch size.
-    #[arg(long, default_value_t = 32)]
-    pub batch_size: usize,
-    /// Initial learning rate (Adam).
-    #[arg(long, default_value_t = 1e-4)]
-    pub lr: f64,
-    /// Seed of the initial weights, the shuffle and the perturbations.
-    #[arg(long, default_value_t = 0)]
-    pub seed: u64,
-    /// Validate (and checkpoint) every N epochs.
-    #[arg(long, default_value_t = 10)]
-    pub val_every: u32,
-    /// Pool size of the decoder.
-    #[arg(long, default_value_t = crate::models::decoder::DecoderConfig::released().pool_size)]
-    pub pool_size: usize,
-    /// Box-MLP width of the decoder.
-    #[arg(long, default_value_t = crate::models::decoder::DecoderConfig::released().box_hidden)]
-    pub box_hidden: usize,
-    /// Trunk width of the decoder.
-    #[arg(long, default_value_t = crate::models::decoder::DecoderConfig::released().hidden)]
-    pub hidden: usize,
+    /// Batch size, learning rate, seed, validation interval, decoder size.
+    #[command(flatten)]
+    pub recipe: crate::train::cli::Recipe,
     /// DAgger rounds after behavioural cloning.
     #[arg(long, default_value_t = 0)]
     pub dagger: usize,
@@ -371,13 +353,7 @@ impl Experiment {
         let a = &self.args;
         let mut o = TrainOptions::new(datasets, self.out.join("split").join("val"), run.to_path_buf());
         o.epochs = epochs;
-        o.batch_size = a.batch_size;
-        o.lr = a.lr;
-        o.seed = a.seed;
-        o.val_every = a.val_every;
-        o.pool_size = a.pool_size;
-        o.box_hidden = a.box_hidden;
-        o.hidden = a.hidden;
+        a.recipe.apply(&mut o);
         o.init = init;
         o.progress = self.progress;
         let metrics_path = run.join("metrics.csv");
@@ -444,7 +420,7 @@ impl Experiment {
             "decoder": decoder_id,
             "perception": self.perception().name(),
             "perturb": perturb.label(),
-            "seed": self.args.seed,
+            "seed": self.args.recipe.seed,
             "max_steps": self.args.max_steps,
             "collisions": self.collisions(),
             "starts": self.args.eval_starts,
@@ -462,7 +438,7 @@ impl Experiment {
                 tau_com: Some(tau),
                 dataset: None,
                 perturb,
-                seed: x.args.seed,
+                seed: x.args.recipe.seed,
                 collisions: x.collisions(),
                 progress: x.progress,
                 // An interrupted stage's partial output is replaced.
@@ -534,7 +510,7 @@ impl Experiment {
             link(&src.join("target_object.txt"), &data.join("target_object.txt"))?;
             let driver = Driver::Policy { weights: weights.clone(), perception: x.perception(), config: PolicyConfig::default() };
             let tau = rollout::tau_from_dataset(&src)?;
-            let course = Course::new(&x.scene, tau, x.args.max_steps, Perturbation::default(), x.args.seed, x.collisions())?;
+            let course = Course::new(&x.scene, tau, x.args.max_steps, Perturbation::default(), x.args.recipe.seed, x.collisions())?;
             let mut pilot = Pilot::load(&driver, &x.scene, &x.device)?;
             let pb = rollout::progress_bar(chosen.len(), x.progress, &format!("dagger {round}: collect"));
             let mut states = 0usize;
@@ -570,8 +546,8 @@ impl Experiment {
         let train_key = json!({
             "extract": self.manifest.stages["extract"].key,
             "split": self.manifest.stages["split"].key,
-            "epochs": a.epochs, "batch_size": a.batch_size, "lr": a.lr, "seed": a.seed, "val_every": a.val_every,
-            "pool_size": a.pool_size, "box_hidden": a.box_hidden, "hidden": a.hidden,
+            "epochs": a.epochs, "batch_size": a.recipe.batch_size, "lr": a.recipe.lr, "seed": a.recipe.seed, "val_every": a.recipe.val_every,
+            "pool_size": a.recipe.pool_size, "box_hidden": a.recipe.box_hidden, "hidden": a.recipe.hidden,
         });
         let bc = self.stage("train", train_key.clone(), |x| x.train_into(&x.out.join("train"), vec![split.join("train")], a.epochs, None))?;
 
@@ -585,7 +561,7 @@ impl Experiment {
 
         let mut trainings = vec![json!({"name": "bc", "result": bc})];
         let mut datasets = vec![split.join("train")];
-        let dagger_epochs = a.dagger_epochs.unwrap_or((a.epochs / 3).max(a.val_every));
+        let dagger_epochs = a.dagger_epochs.unwrap_or((a.epochs / 3).max(a.recipe.val_every));
         let mut prev_key = train_key;
         for round in 1..=a.dagger {
             let visited = self.dagger_collect(round, &checkpoint)?;
@@ -751,11 +727,11 @@ impl SettingsView {
             subset: a.subset,
             val_every_nth: a.val_every_nth,
             epochs: a.epochs,
-            batch_size: a.batch_size,
-            lr: a.lr,
-            seed: a.seed,
-            val_every: a.val_every,
-            decoder: [a.pool_size, a.box_hidden, a.hidden],
+            batch_size: a.recipe.batch_size,
+            lr: a.recipe.lr,
+            seed: a.recipe.seed,
+            val_every: a.recipe.val_every,
+            decoder: [a.recipe.pool_size, a.recipe.box_hidden, a.recipe.hidden],
             dagger: a.dagger,
             dagger_epochs: a.dagger_epochs,
             dagger_starts: a.dagger_starts,
@@ -818,7 +794,7 @@ pub fn run(args: ExperimentArgs) -> Result<Value> {
     if args.val_every_nth < 2 {
         return Err(Error::Input(format!("--val-every-nth {}: expected at least 2 (1 would hold out every trajectory)", args.val_every_nth)));
     }
-    if args.epochs == 0 || args.val_every == 0 || args.batch_size == 0 {
+    if args.epochs == 0 || args.recipe.val_every == 0 || args.recipe.batch_size == 0 {
         return Err(Error::Input("--epochs, --val-every and --batch-size must be at least 1".into()));
     }
     for p in &args.perturb {

@@ -54,15 +54,8 @@ pub struct TrainArgs {
     /// Epochs (a resumed run may be given more).
     #[arg(long, default_value_t = 1000)]
     pub epochs: u32,
-    /// Batch size.
-    #[arg(long, default_value_t = 32)]
-    pub batch_size: usize,
-    /// Initial learning rate (Adam).
-    #[arg(long, default_value_t = 1e-4)]
-    pub lr: f64,
-    /// Seed of the shuffle and of the initial weights.
-    #[arg(long, default_value_t = 0)]
-    pub seed: u64,
+    #[command(flatten)]
+    pub recipe: Recipe,
     /// Take batches in sample order (no shuffle).
     #[arg(long)]
     pub no_shuffle: bool,
@@ -72,6 +65,24 @@ pub struct TrainArgs {
     /// Continue the run in --out from its last state (bit-identical to an uninterrupted run).
     #[arg(long)]
     pub resume: bool,
+    /// Stop as Ctrl-C would after N batches (for testing --resume).
+    #[arg(long, hide = true)]
+    pub interrupt_after: Option<u64>,
+}
+
+/// The training settings `train` and `sim experiment` share (defaults: the paper's recipe and
+/// the released decoder size).
+#[derive(Args, Debug, Clone)]
+pub struct Recipe {
+    /// Batch size.
+    #[arg(long, default_value_t = 32)]
+    pub batch_size: usize,
+    /// Initial learning rate (Adam).
+    #[arg(long, default_value_t = 1e-4)]
+    pub lr: f64,
+    /// Seed of the shuffle and of the initial weights.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
     /// Validate and checkpoint every N epochs (and after the last).
     #[arg(long, default_value_t = 10)]
     pub val_every: u32,
@@ -84,9 +95,19 @@ pub struct TrainArgs {
     /// Trunk width of a freshly initialised decoder.
     #[arg(long, default_value_t = DecoderConfig::released().hidden)]
     pub hidden: usize,
-    /// Stop as Ctrl-C would after N batches (for testing --resume).
-    #[arg(long, hide = true)]
-    pub interrupt_after: Option<u64>,
+}
+
+impl Recipe {
+    /// Sets these fields of `o`.
+    pub fn apply(&self, o: &mut TrainOptions) {
+        o.batch_size = self.batch_size;
+        o.lr = self.lr;
+        o.seed = self.seed;
+        o.val_every = self.val_every;
+        o.pool_size = self.pool_size;
+        o.box_hidden = self.box_hidden;
+        o.hidden = self.hidden;
+    }
 }
 
 /// `lastmeter validate --decoder DIR EMB`.
@@ -131,16 +152,10 @@ pub fn extract(a: &ExtractArgs, device: &Device) -> Result<()> {
 pub fn train(a: &TrainArgs, device: &Device) -> Result<bool> {
     let mut o = TrainOptions::new(a.datasets.clone(), a.val.clone(), a.out.clone());
     o.epochs = a.epochs;
-    o.batch_size = a.batch_size;
-    o.lr = a.lr;
-    o.seed = a.seed;
+    a.recipe.apply(&mut o);
     o.shuffle = !a.no_shuffle;
     o.init = a.init.clone();
     o.resume = a.resume;
-    o.val_every = a.val_every;
-    o.pool_size = a.pool_size;
-    o.box_hidden = a.box_hidden;
-    o.hidden = a.hidden;
     o.interrupt_after = a.interrupt_after;
     o.progress = progress();
     let out = trainer::train(&o, device)?;
