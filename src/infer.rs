@@ -1,4 +1,4 @@
-//! `lastmeter infer`: one model, raw tensors in and out (INTERFACES.md).
+//! `lastmeter infer`: one model, raw tensors in and out (docs/DESIGN.md).
 
 use std::path::Path;
 
@@ -84,7 +84,7 @@ pub fn finish_inputs(file: TensorFile, accepted: &[&str]) -> Result<()> {
     )))
 }
 
-/// INTERFACES.md's error of `got` against `expected`: max |got - expected| / max(1, max |expected|),
+/// docs/DESIGN.md's error of `got` against `expected`: max |got - expected| / max(1, max |expected|),
 /// infinite where `got` holds a NaN or an infinity. Entries that say "never" (OWLv2's padded
 /// queries: `f32::MIN` from transformers, `-inf` under `--precision f16`) must say it on both
 /// sides and stay out of the scale, which they would otherwise make meaningless.

@@ -3,8 +3,8 @@
 //! Perception models (DINOv2 with registers, OWLv2, SAM2.1) and the score
 //! decoder load Hugging Face checkpoints and reproduce transformers' outputs
 //! ([`models`]); [`pipeline::Policy`] runs the control step end to end and
-//! [`serve`] keeps it running behind JSON lines. See `SPEC.md` and
-//! `INTERFACES.md` in the project's shared folder for the system they serve.
+//! [`serve`] keeps it running behind JSON lines. See `docs/DESIGN.md` for the
+//! system they serve.
 
 pub mod bench;
 pub mod checkpoint;

@@ -37,7 +37,7 @@ enum Iou {
     Mask,
 }
 
-/// Options every compute command takes (INTERFACES.md).
+/// Options every compute command takes (docs/DESIGN.md).
 #[derive(Args)]
 struct ComputeArgs {
     /// Compute device: cpu, or a GPU: wgpu, vulkan, cuda (those this build has; also flex, ndarray).

@@ -1,4 +1,4 @@
-//! Process-wide compute settings every compute command takes (INTERFACES.md:
+//! Process-wide compute settings every compute command takes (docs/DESIGN.md:
 //! `--device`, `--threads`, `--precision`).
 
 use burn::tensor::{Device, FloatDType};

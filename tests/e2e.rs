@@ -1,9 +1,9 @@
 //! End-to-end parity of the control step against `tools/fixtures/e2e.py`
-//! (SPEC.md §2 in PyTorch with transformers models: small random configs of all
+//! (docs/DESIGN.md (One control step) in PyTorch with transformers models: small random configs of all
 //! four models, real photographs as goal/current view sets), and the exactness
 //! of skipping DINOv2 on views the mask does not touch.
 //!
-//! Bars (issue 6): action, classes and stop decisions exact; boxes within 1 px;
+//! Bars: action, classes and stop decisions exact; boxes within 1 px;
 //! logits within 1e-3. Intermediate values are checked too, so that a failure
 //! says which stage went wrong.
 
@@ -320,7 +320,7 @@ fn step_on_wgpu_matches_pytorch() {
     assert!(worst <= 1e-2, "wgpu: logits {} vs {}: {worst:e}", got["logits"], c["logits"]);
 }
 
-/// `--precision f16` on wgpu (issue 14) keeps PyTorch f32's decisions on every case: the same
+/// `--precision f16` on wgpu keeps PyTorch f32's decisions on every case: the same
 /// action, classes, aux stop and stop, boxes within 2 px, masks with IoU >= 0.98. Its own
 /// process per case (burn fixes a device's dtypes once per process).
 #[cfg(feature = "wgpu")]

@@ -1,10 +1,10 @@
-//! `--precision f16` (issue 14): f16 weights and activations on a GPU device, LayerNorm and
+//! `--precision f16`: f16 weights and activations on a GPU device, LayerNorm and
 //! the other range-bound ops in f32 (`nn::half`). Each run is its own `lastmeter` process:
 //! burn fixes a device's dtypes once per process, and this test binary's other wgpu tests
 //! run f32 on the same device.
 //!
 //! Bars, against PyTorch's f32 outputs (the fixtures): every model's outputs within the f16
-//! bars below (INTERFACES.md's relative error; measured worst on lavapipe in the note), and on
+//! bars below (docs/DESIGN.md's relative error; measured worst on lavapipe in the note), and on
 //! every end-to-end case the f32 decisions: the same action, classes, aux stop and stop,
 //! boxes within 2 px, masks with IoU >= 0.98 against PyTorch's.
 

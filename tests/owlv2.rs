@@ -17,7 +17,7 @@ fn model_cases() -> Vec<PathBuf> {
     common::cases("owlv2").into_iter().filter(|c| c.join("checkpoint").is_dir()).collect()
 }
 
-/// Relative error as INTERFACES.md defines it, except that entries transformers sets to the most
+/// Relative error as docs/DESIGN.md defines it, except that entries transformers sets to the most
 /// negative f32 (padded queries) must be exactly that and are left out of the scale, which they
 /// would otherwise make meaningless.
 fn masked_rel_err(key: &str, got: &[f32], exp: &[f32]) -> f32 {
@@ -120,7 +120,7 @@ fn text_embeddings_reused_across_frames() {
     }
 }
 
-/// `lastmeter infer owlv2` through the binary: outputs as INTERFACES.md names them; a bad input
+/// `lastmeter infer owlv2` through the binary: outputs as docs/DESIGN.md names them; a bad input
 /// is one line on stderr and a non-zero exit.
 #[test]
 fn cli_infer_owlv2() {

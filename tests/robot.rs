@@ -1,4 +1,4 @@
-//! The robot binary (issue 11): the static CPU build running alone, `--device wgpu` without a
+//! The robot binary: the static CPU build running alone, `--device wgpu` without a
 //! driver, `serve` under signals, a closed stdout, a client dying mid-request, oversized and
 //! non-UTF-8 requests, and a short soak (`tools/soak.py`).
 

@@ -1,4 +1,4 @@
-//! Training (SPEC.md §3) against the PyTorch reference loop
+//! Training (docs/DESIGN.md (Training)) against the PyTorch reference loop
 //! (`tools/fixtures/train.py`, fixtures in `tests/fixtures/train/`): the torch
 //! `.pt` reader, the sample list, ReduceLROnPlateau, the loop's losses, weights
 //! and accuracy counts, bit-identical resume, and `extract` -> `train` ->

@@ -11,7 +11,7 @@
     python tools/bench_torch.py step_reference  # the whole step as the reference runs it (goal every step)
     python tools/bench_torch.py step_cached     # the whole step with the goal computed once
 
-The step cases run tools/fixtures/e2e.py's TorchPipeline (SPEC.md section 2 with
+The step cases run tools/fixtures/e2e.py's TorchPipeline (docs/DESIGN.md section 2 with
 transformers models) at the real sizes with random weights on the bundled
 photographs (tests/fixtures/e2e/views), and print one run's per-stage times
 before the timed runs (as benches/step.rs does).

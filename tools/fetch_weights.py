@@ -1,5 +1,5 @@
 #!/usr/bin/env python3
-"""Puts the checkpoints into weights/ in the layout of INTERFACES.md.
+"""Puts the checkpoints into weights/ in the layout of docs/DESIGN.md.
 
     weights/dinov2/    <- facebook/dinov2-with-registers-large
     weights/owlv2/     <- google/owlv2-base-patch16-ensemble (+ tokenizer files)

@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# The GPU check (issue 14), made for the lent device machine: no network, no cargo. It runs a
+# The GPU check, made for the lent device machine: no network, no cargo. It runs a
 # lastmeter binary built elsewhere and carried over (tools/gpu_check.sh --build, here, makes it),
 # records everything under OUT and prints a summary; tools/gpu_report.py turns OUT into the
 # README's table and checks the step decisions afterwards, on any machine.

@@ -513,7 +513,7 @@ def main(argv=None):
         epilog="The last line of stdout is one JSON object with the outcome. Exit 0: succeeded, 2: timed out, 1: error.",
     )
     ap.add_argument("--lastmeter", required=True, metavar="BIN", help="the lastmeter binary")
-    ap.add_argument("--weights", required=True, metavar="W", help="the weights directory (INTERFACES.md layout)")
+    ap.add_argument("--weights", required=True, metavar="W", help="the weights directory (docs/DESIGN.md layout)")
     ap.add_argument("--device", default="cpu", help="cpu or wgpu (default cpu)")
     ap.add_argument("--goal", required=True, metavar="DIR", help="goal views 0,1,2,3")
     ap.add_argument("--prompt", required=True, help="the object's name, e.g. chair")

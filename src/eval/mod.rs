@@ -36,7 +36,7 @@ fn pct(n: u64, total: u64) -> f64 {
 }
 
 impl Report {
-    /// INTERFACES.md's JSON: `accuracy`, `samples`, `per_head`, `confusion` (rows = label), and extras.
+    /// docs/DESIGN.md's JSON: `accuracy`, `samples`, `per_head`, `confusion` (rows = label), and extras.
     pub fn to_json(&self) -> Value {
         let c = &self.counts;
         json!({

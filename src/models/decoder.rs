@@ -1,4 +1,4 @@
-//! The score decoder (SPEC.md §2 step 6): current and goal object boxes and
+//! The score decoder (docs/DESIGN.md (One control step) step 6): current and goal object boxes and
 //! object-centric embeddings -> 3 x 3 action logits and the score matrix.
 //!
 //! As the released code computes it (`ScoreMlp5`):
@@ -29,7 +29,7 @@ fn d_pool() -> usize { 8 }
 fn d_box_hidden() -> usize { 512 }
 fn d_hidden() -> usize { 1024 }
 
-/// The decoder checkpoint's `config.json` (INTERFACES.md); absent fields take the released values.
+/// The decoder checkpoint's `config.json` (docs/DESIGN.md); absent fields take the released values.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
 pub struct DecoderConfig {
     /// Channels of the object-centric embeddings (DINOv2's width, 1024).
@@ -281,7 +281,7 @@ pub fn infer(checkpoint: &std::path::Path, mut inputs: TensorFile, device: &Devi
     let ckpt = Checkpoint::open(checkpoint)?;
     let config = ckpt.validated_config(DecoderConfig::validate)?;
     let c = config.embed_dim;
-    // The pipeline pools object embeddings to 16 x 16 (SPEC.md §2 step 5); INTERFACES.md fixes that size here.
+    // The pipeline pools object embeddings to 16 x 16 (docs/DESIGN.md (One control step) step 5); docs/DESIGN.md fixes that size here.
     let cur_e = take_f32(&mut inputs, "current_embeddings", |s| match *s {
         [b, ch, 16, 16] if b > 0 && ch == c => Ok(()),
         _ => Err(format!("[B>=1, {c}, 16, 16] (embed_dim {c} from {})", ckpt.config_path.display())),

@@ -1,4 +1,4 @@
-//! One control step (SPEC.md §2): views in ([`views`]), the models and rules
+//! One control step (docs/DESIGN.md (One control step)): views in ([`views`]), the models and rules
 //! around them ([`policy`]), object-centric embeddings, the auxiliary stop and
 //! the action semantics ([`object_embedding`](mod@object_embedding), [`stop`]), and debug images.
 //!

@@ -1,4 +1,4 @@
-//! Object-centric embedding (SPEC.md §2 step 5), as the released code computes it:
+//! Object-centric embedding (docs/DESIGN.md (One control step) step 5), as the released code computes it:
 //!
 //! 1. the panorama mask `[H, W]` is resized to the feature grid `[h, w]` with
 //!    `F.interpolate(mode="nearest")` (ATen's index rule);

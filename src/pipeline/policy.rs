@@ -1,7 +1,7 @@
-//! One control step end to end (SPEC.md §2): four views, a goal and a prompt in,
+//! One control step end to end (docs/DESIGN.md (One control step)): four views, a goal and a prompt in,
 //! an action out.
 //!
-//! [`Policy`] holds the four models of a weights directory (INTERFACES.md
+//! [`Policy`] holds the four models of a weights directory (docs/DESIGN.md
 //! layout). [`Policy::set_goal`] computes, once per goal, the prompt's text
 //! embedding and the goal's detection, mask, box and object embedding;
 //! [`Policy::step`] runs steps 1-7 on the current views only.
@@ -126,7 +126,7 @@ pub struct Models {
 }
 
 impl Models {
-    /// Loads `WEIGHTS/{dinov2,owlv2,sam2,decoder}` (INTERFACES.md); the tokenizer files sit in `WEIGHTS/owlv2/`.
+    /// Loads `WEIGHTS/{dinov2,owlv2,sam2,decoder}` (docs/DESIGN.md); the tokenizer files sit in `WEIGHTS/owlv2/`.
     pub fn load(weights: impl AsRef<Path>, device: &Device) -> Result<Self> {
         let weights = weights.as_ref();
         if !weights.is_dir() {
@@ -296,7 +296,7 @@ impl StepOutcome {
         self.aux.fires
     }
 
-    /// The `lastmeter step` JSON object (INTERFACES.md fields, then extras).
+    /// The `lastmeter step` JSON object (docs/DESIGN.md fields, then extras).
     pub fn to_json(&self) -> Value {
         let [sx, sy, st] = self.action.signs();
         let det = |d: &Option<Detection>| d.map_or(Value::Null, |d| json!({"score": d.score, "box": d.bbox}));

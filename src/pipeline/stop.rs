@@ -1,4 +1,4 @@
-//! The auxiliary stop, the action semantics and the episode rule (SPEC.md §2 step 7, §2 Output).
+//! The auxiliary stop, the action semantics and the episode rule (docs/DESIGN.md (One control step) step 7, §2 Output).
 //!
 //! - IoU of the current and goal boxes (released code; the default) or of the
 //!   masks (the paper) must exceed 0.6, and the centres of mass of the two
@@ -173,7 +173,7 @@ impl Direction {
         }
     }
 
-    /// -1, 0 or 1 (INTERFACES.md's `action` field).
+    /// -1, 0 or 1 (docs/DESIGN.md's `action` field).
     pub fn sign(self) -> i8 {
         self.class() as i8 - 1
     }

@@ -1,4 +1,4 @@
-//! Camera views in, panorama out (SPEC.md §2 Inputs and step 1).
+//! Camera views in, panorama out (docs/DESIGN.md (One control step) Inputs and step 1).
 //!
 //! A view set is the four views 0 front, 1 right, 2 back, 3 left, each an RGB
 //! image of 640 x 480 (height x width). Images of another size are resized to
@@ -16,7 +16,7 @@ use crate::nn::resample_u8::{U8Kernel, resize_u8};
 
 /// Views per observation, in panorama order.
 pub const NUM_VIEWS: usize = 4;
-/// View height after resizing (SPEC.md §2).
+/// View height after resizing (docs/DESIGN.md (One control step)).
 pub const VIEW_HEIGHT: usize = 640;
 /// View width after resizing.
 pub const VIEW_WIDTH: usize = 480;

@@ -1,5 +1,5 @@
 //! `lastmeter sim collect --scene S --out DATASET [--subset N]`: expert demonstrations in the
-//! reference's dataset layout (SPEC.md §3), as its `experiment/trajectory_collector.py` records
+//! reference's dataset layout (docs/DESIGN.md (Training)), as its `experiment/trajectory_collector.py` records
 //! them on the robot.
 //!
 //! ```text
@@ -19,7 +19,7 @@
 //!
 //! `tau_com` in the record is the largest distance (panorama pixels) between the centre of mass
 //! of the target's ground-truth mask in a trajectory's final observation and in the goal
-//! observation: SPEC.md §4's tau_CoM for these trajectories.
+//! observation: docs/DESIGN.md (Evaluation)'s tau_CoM for these trajectories.
 
 use std::path::{Path, PathBuf};
 use std::time::Instant;

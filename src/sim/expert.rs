@@ -1,4 +1,4 @@
-//! The expert of SPEC.md §3 and the paper's start poses.
+//! The expert of docs/DESIGN.md (Training) and the paper's start poses.
 //!
 //! As the reference's `experiment/trajectory_collector.py` computes it: the robot's pose in the
 //! goal frame `(x, y, yaw)` (what Spot's localisation reports as the pose relative to the goal

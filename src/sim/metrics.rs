@@ -1,4 +1,4 @@
-//! One episode's outcome and SPEC.md §4's metrics over many: what `sim rollout` writes and
+//! One episode's outcome and docs/DESIGN.md (Evaluation)'s metrics over many: what `sim rollout` writes and
 //! `sim experiment` tabulates (a leaf module: the rollout, the plot and the report read it).
 //!
 //! - translation success: stopped (2 consecutive stops within the step limit), no collision,
@@ -13,7 +13,7 @@ use super::collision::Hit;
 use super::expert::Start;
 use super::scene::Pose;
 
-/// Translation success radius, metres (SPEC.md §4).
+/// Translation success radius, metres (docs/DESIGN.md (Evaluation)).
 pub const TRANSLATION_TOLERANCE_M: f64 = 0.3;
 /// Edge alignment yaw tolerance, degrees (the paper; the released rollout code uses < 0.15 rad).
 pub const YAW_TOLERANCE_DEG: f64 = 8.0;

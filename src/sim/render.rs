@@ -17,7 +17,7 @@ use crate::error::Result;
 use crate::pipeline::Mask;
 use crate::pipeline::views::{NUM_VIEWS, PANORAMA_HEIGHT, PANORAMA_WIDTH, VIEW_HEIGHT, VIEW_WIDTH, ViewSet};
 
-/// Yaw of camera `i` in the robot frame: 0 front, 1 right, 2 back, 3 left (SPEC.md §2's view order).
+/// Yaw of camera `i` in the robot frame: 0 front, 1 right, 2 back, 3 left (docs/DESIGN.md (One control step)'s view order).
 pub const CAMERA_YAW_DEG: [f64; NUM_VIEWS] = [0.0, -90.0, 180.0, 90.0];
 
 /// Colour where nothing was drawn (never visible inside a closed room).

@@ -1,5 +1,5 @@
 //! `lastmeter sim rollout`: closed-loop episodes from the paper's evaluation starts, scored as
-//! SPEC.md §4 does.
+//! docs/DESIGN.md (Evaluation) does.
 //!
 //! Per start: the robot is placed at the start pose; each step renders the four views (JPEG
 //! round trip, as recorded images are), the driver picks an action, the base moves by it. The
@@ -63,7 +63,7 @@ impl Perception {
 /// Who drives.
 #[derive(Debug, Clone)]
 pub enum Driver {
-    /// The expert of SPEC.md §3 (knows the pose).
+    /// The expert of docs/DESIGN.md (Training) (knows the pose).
     Expert,
     /// The learned policy of a weights directory.
     Policy {

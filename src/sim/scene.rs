@@ -9,7 +9,7 @@
 //! are errors (a typo must not silently fall back to a default).
 //!
 //! Coordinates: metres, world frame with z up, the floor at z = 0; yaw counter-clockwise from +x.
-//! The robot frame is x forward, y left (SPEC.md §2). Meshes: `builtin:chair` (seat, back, four
+//! The robot frame is x forward, y left (docs/DESIGN.md (One control step)). Meshes: `builtin:chair` (seat, back, four
 //! legs; its front faces +x, so the seat is sat on from +x), `builtin:table`, `builtin:box` (a unit
 //! cube, sized by `scale`), or the path of an OBJ file (`v`, `vt`, `f`; y-up by default; placed
 //! with its lowest point on the floor and its footprint centred on `position`).

@@ -1,4 +1,4 @@
-//! An embeddings directory (EMB, INTERFACES.md): what `extract` writes and
+//! An embeddings directory (EMB, docs/DESIGN.md): what `extract` writes and
 //! `train` / `validate` read.
 //!
 //! Two layouts load, trajectory by trajectory:

@@ -1,7 +1,7 @@
 //! `lastmeter extract DATASET --weights W --out EMB`: the reference's
 //! `training/extract_embeddings.py`, through the same [`Policy`] as `lastmeter step`.
 //!
-//! DATASET (SPEC.md §3): `target_object.txt`, `Goal_Images/{0..3}.jpg`,
+//! DATASET (docs/DESIGN.md (Training)): `target_object.txt`, `Goal_Images/{0..3}.jpg`,
 //! `NNN/SS/{0..3}.jpg`, `NNN/actions.csv`. EMB gets `target_object.txt`,
 //! `goal.safetensors` + `goal.jpg` (the goal once: `Policy::set_goal`), and
 //! per trajectory `NNN/steps.safetensors` (`boxes` `[S, 4]`, `embeddings`

@@ -1,4 +1,4 @@
-//! Learning from demonstrations (SPEC.md §3): `lastmeter extract` turns a
+//! Learning from demonstrations (docs/DESIGN.md (Training)): `lastmeter extract` turns a
 //! dataset of recorded trajectories into embeddings, `lastmeter train` trains
 //! the score decoder on them by behavioural cloning, exactly as the
 //! reference's `training/` scripts do, on burn's autodiff.

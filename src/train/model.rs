@@ -1,7 +1,7 @@
 //! The score decoder as a trainable function of its parameters, the loss and
 //! PyTorch's Adam, on burn's autodiff.
 //!
-//! The forward is the one of [`crate::models::decoder::ScoreDecoder`] (SPEC.md
+//! The forward is the one of [`crate::models::decoder::ScoreDecoder`] (docs/DESIGN.md
 //! §2 step 6; `tests/train.rs` checks that both give the same logits on the same
 //! checkpoint), split in two: the embedding side (`F.normalize`, adaptive
 //! average pooling to 8 x 8 tokens) depends on no weight, so [`tokens`] runs

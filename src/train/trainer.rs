@@ -117,7 +117,7 @@ pub struct MetricsRow {
     pub lr: f64,
 }
 
-/// The header of `metrics.csv` (INTERFACES.md).
+/// The header of `metrics.csv` (docs/DESIGN.md).
 pub const METRICS_HEADER: &str = "epoch,train_loss,train_accuracy,val_accuracy,lr";
 
 /// `metrics.csv` text for `rows`.

@@ -59,7 +59,7 @@ pub fn wgpu_device() -> Option<Device> {
     }
 }
 
-/// INTERFACES.md's error: max |got - expected| / max(1, max |expected|) (`lastmeter::infer::rel_err`,
+/// docs/DESIGN.md's error: max |got - expected| / max(1, max |expected|) (`lastmeter::infer::rel_err`,
 /// what `lastmeter compare` prints).
 pub fn rel_err(got: &[f32], expected: &[f32]) -> f32 {
     assert_eq!(got.len(), expected.len());

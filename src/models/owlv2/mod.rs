@@ -208,7 +208,7 @@ pub fn random_checkpoint(cfg: &Owlv2Config, seed: u64) -> TensorFile {
 }
 
 /// `lastmeter infer owlv2`: `pixel_values`, `input_ids`, `attention_mask` -> `logits`,
-/// `pred_boxes`, `objectness_logits` (INTERFACES.md).
+/// `pred_boxes`, `objectness_logits` (docs/DESIGN.md).
 pub fn infer(checkpoint: &Path, mut inputs: TensorFile, device: &Device) -> Result<Vec<(String, HostTensor)>> {
     use crate::infer::{take_f32, take_i64};
     let ckpt = Checkpoint::open(checkpoint)?;

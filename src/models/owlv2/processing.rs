@@ -10,7 +10,7 @@
 //! Post-processing is `post_process_object_detection` (max logit over the
 //! queries, sigmoid, `score > threshold`, cxcywh -> xyxy, scaled by the
 //! longer side of the original image, since the input was padded to a square)
-//! followed by SPEC.md §2 step 2 as the reference implementation does it: of
+//! followed by docs/DESIGN.md (One control step) step 2 as the reference implementation does it: of
 //! any two overlapping boxes (IoU > 0) the smaller is dropped, greedily in
 //! detection order, and the highest score among the rest is chosen.
 
@@ -240,7 +240,7 @@ pub fn choose(dets: &[Detection], kept: &[usize], previous: Option<&[f32; 4]>) -
     argmax(&|i| dets[i].score).map(|(i, _)| i)
 }
 
-/// The whole of SPEC.md §2 step 2 after the model: post-processing, overlap filter, choice.
+/// The whole of docs/DESIGN.md (One control step) step 2 after the model: post-processing, overlap filter, choice.
 pub fn best_box(
     logits: &[f32],
     pred_boxes: &[f32],
