@@ -221,6 +221,8 @@ struct Experiment {
     scene_id: Value,
     weights_id: Value,
     rows: Vec<Row>,
+    /// tau_CoM of the other scenes, once computed.
+    taus: BTreeMap<PathBuf, f64>,
 }
 
 impl Experiment {
@@ -404,12 +406,18 @@ impl Experiment {
         Ok(dir)
     }
 
-    fn tau(&self, scene: &Scene) -> Result<f64> {
+    /// tau_CoM of `scene`: the collection's record for the training scene; for another scene
+    /// computed from the expert's 715 trajectories once (a few hundred renders), then kept.
+    fn tau(&mut self, scene: &Scene) -> Result<f64> {
         if scene.path == self.scene.path {
-            rollout::tau_from_dataset(&self.out.join("data"))
-        } else {
-            rollout::tau_com_from_training(scene)
+            return rollout::tau_from_dataset(&self.out.join("data"));
         }
+        if let Some(t) = self.taus.get(&scene.path) {
+            return Ok(*t);
+        }
+        let t = rollout::tau_com_from_training(scene)?;
+        self.taus.insert(scene.path.clone(), t);
+        Ok(t)
     }
 
     /// Rolls `driver` out from the 49 evaluation starts in `scene_path` under `perturb`: one row.
@@ -838,6 +846,7 @@ pub fn run(args: ExperimentArgs) -> Result<Value> {
         scene_id,
         weights_id: Value::Object(weights_id),
         rows: Vec::new(),
+        taus: BTreeMap::new(),
     };
     x.run()
 }
