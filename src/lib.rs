@@ -11,6 +11,7 @@ pub mod checked;
 pub mod checkpoint;
 pub mod device;
 pub mod error;
+pub mod fetch;
 pub mod infer;
 pub mod models;
 pub mod nn;

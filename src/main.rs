@@ -272,6 +272,42 @@ enum Command {
         #[arg(long)]
         force: bool,
     },
+    /// The three hub checkpoints into WEIGHTS/{dinov2,owlv2,sam2}, checked, and a reference
+    /// decoder `.pth` into WEIGHTS/decoder: a robot sets itself up without Python. Interrupted
+    /// downloads continue where they stopped; what is in place is kept.
+    Fetch {
+        /// The weights directory.
+        #[arg(long, default_value = "weights")]
+        out: PathBuf,
+        /// Only these, comma-separated (default: the three hub checkpoints, and the decoder when
+        /// --decoder-pth is given).
+        #[arg(long, value_delimiter = ',', value_parser = ["dinov2", "owlv2", "sam2", "decoder"])]
+        only: Vec<String>,
+        /// A branch, tag or commit of the hub repositories (default: main).
+        #[arg(long)]
+        revision: Option<String>,
+        /// The hub, or a mirror of it.
+        #[arg(long, env = "HF_ENDPOINT", default_value = lastmeter::fetch::HUB)]
+        endpoint: String,
+        /// A hub token, for gated repositories.
+        #[arg(long, env = "HF_TOKEN", hide_env_values = true)]
+        token: Option<String>,
+        /// A score decoder trained by the PyTorch reference (as `import-decoder` takes it).
+        #[arg(long)]
+        decoder_pth: Option<PathBuf>,
+        /// The DINOv2 width that decoder was trained on.
+        #[arg(long, default_value_t = 1024, value_parser = lastmeter::checked::count)]
+        embed_dim: usize,
+        /// Retries of an interrupted download within this run.
+        #[arg(long, default_value_t = 3)]
+        retries: usize,
+        /// List what would come, download nothing.
+        #[arg(long)]
+        dry_run: bool,
+        /// Fetch again (or import again) what is already in place.
+        #[arg(long)]
+        force: bool,
+    },
     /// Accuracy, per-head accuracy and confusion matrices of a decoder checkpoint on embeddings.
     Validate {
         #[command(flatten)]
@@ -342,6 +378,19 @@ fn run(cli: Cli) -> lastmeter::Result<()> {
                 "{}",
                 serde_json::json!({"out": out.display().to_string(), "embed_dim": c.embed_dim, "pool_size": c.pool_size, "box_hidden": c.box_hidden, "hidden": c.hidden})
             );
+            Ok(())
+        }
+        Command::Fetch { out, only, revision, endpoint, token, decoder_pth, embed_dim, retries, dry_run, force } => {
+            let decoder = only.iter().any(|n| n == "decoder") || (only.is_empty() && decoder_pth.is_some());
+            if decoder && decoder_pth.is_none() {
+                return Err(lastmeter::Error::Input("fetch --only decoder: the decoder is not on the hub; give --decoder-pth PATH (a reference .pth)".into()));
+            }
+            let models: Vec<String> = if only.is_empty() { lastmeter::fetch::HUB_MODELS.iter().map(|m| m.name.to_string()).collect() } else { only.into_iter().filter(|n| n != "decoder").collect() };
+            let opts = lastmeter::fetch::FetchOptions { out: out.clone(), models, revision, endpoint, token, retries, dry_run, force };
+            lastmeter::fetch::fetch(&opts, |done| println!("{done}"))?;
+            if let Some(pth) = decoder_pth.filter(|_| decoder) {
+                println!("{}", lastmeter::fetch::import_decoder(&pth, &out, embed_dim, dry_run, force)?);
+            }
             Ok(())
         }
         Command::Validate { args, compute } => lastmeter::train::cli::validate(&args, &compute.init()?),

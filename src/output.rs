@@ -135,6 +135,26 @@ pub fn fresh_file(flag: &str, path: &Path, force: bool) -> Result<()> {
     }
 }
 
+/// Puts the complete directory `new` at `dir`, replacing what is there: the old one is moved
+/// aside first and removed only once `new` is in place, so a failure leaves one of the two whole.
+pub fn replace_dir(new: &Path, dir: &Path) -> Result<()> {
+    let old = dir.with_file_name(format!(".{}.old-{}", dir.file_name().map_or_else(Default::default, |n| n.to_string_lossy()), std::process::id()));
+    let had = dir.exists();
+    if had {
+        std::fs::rename(dir, &old).map_err(|e| Error::io(dir, e))?;
+    }
+    if let Err(e) = std::fs::rename(new, dir) {
+        if had {
+            let _ = std::fs::rename(&old, dir);
+        }
+        return Err(Error::io(dir, e));
+    }
+    if had {
+        std::fs::remove_dir_all(&old).map_err(|e| Error::io(&old, e))?;
+    }
+    Ok(())
+}
+
 /// The SHA-256 of a file, hex.
 pub fn file_sha256(path: &Path) -> Result<String> {
     use std::io::Read;

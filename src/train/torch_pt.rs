@@ -118,6 +118,30 @@ impl PtTensor {
         self.is_contiguous().then(|| self.storage_start + self.storage_offset * self.dtype.size())
     }
 
+    /// The elements' bytes in row-major order, in their own dtype: borrowed from the file when
+    /// the tensor is contiguous, gathered through the strides otherwise.
+    pub fn row_major_bytes<'a>(&self, file: &'a [u8]) -> std::borrow::Cow<'a, [u8]> {
+        let s = self.dtype.size();
+        if let Some(off) = self.file_offset() {
+            return std::borrow::Cow::Borrowed(&file[off..off + self.numel() * s]);
+        }
+        let storage = &file[self.storage_start..self.storage_start + self.storage_numel * s];
+        let mut out = Vec::with_capacity(self.numel() * s);
+        let mut index = vec![0usize; self.shape.len()];
+        for _ in 0..self.numel() {
+            let e = self.storage_offset + index.iter().zip(&self.stride).map(|(i, st)| i * st).sum::<usize>();
+            out.extend_from_slice(&storage[e * s..(e + 1) * s]);
+            for d in (0..index.len()).rev() {
+                index[d] += 1;
+                if index[d] < self.shape[d] {
+                    break;
+                }
+                index[d] = 0;
+            }
+        }
+        std::borrow::Cow::Owned(out)
+    }
+
     /// The elements in row-major order, as f32, from the file's bytes.
     pub fn to_f32(&self, file: &[u8]) -> Vec<f32> {
         let s = self.dtype.size();
