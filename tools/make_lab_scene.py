@@ -13,7 +13,7 @@ recreates every file of assets/sim/lab/ but README.md, deterministically (fixed 
 - chair_wood.jpg: a pale wood grain the chair's colour multiplies (painted wood).
 - floor_planks.jpg, wall_brick.jpg, wall_stripes.jpg, wall_poster.jpg, wall_panels.jpg: floor and
   the walls at -y, +x, +y, -x, all procedural (no photographs, nothing external).
-- scene.json: a 5 x 7 m room, the chair at (0.6, -0.4) turned 125 degrees, the goal 0.9 m in
+- scene.json: a 5 x 7 m room, the chair at (0.6, -0.4) turned 125 degrees, the goal 1.0 m in
   front of it looking back at it, four distractors. The script checks the layout: distractors at
   least 1.3 m from the chair and 1.8 m (start radius 1.2 m + half the 1.1 m body, rounded up)
   from the goal, every footprint at least 0.8 m inside the walls, and the start region inside
@@ -39,7 +39,7 @@ ROOM_MAX = (3.0, 3.5)
 ROOM_HEIGHT = 2.8
 CHAIR_POS = (0.6, -0.4)
 CHAIR_YAW = 125.0
-GOAL_DIST = 0.9
+GOAL_DIST = 1.0
 START_RADIUS = 1.2
 BODY_HALF = 0.6  # half the 1.1 m body length, rounded up
 WALL_MARGIN = 0.8
@@ -53,7 +53,7 @@ DISTRACTORS = [
 
 
 def goal_pose():
-    """0.9 m in front of the chair's front (its +x turned by its yaw), facing the chair."""
+    """1.0 m in front of the chair's front (its +x turned by its yaw), facing the chair."""
     a = math.radians(CHAIR_YAW)
     x = CHAIR_POS[0] + GOAL_DIST * math.cos(a)
     y = CHAIR_POS[1] + GOAL_DIST * math.sin(a)

@@ -231,7 +231,7 @@ pub struct PoseSpec {
 
 impl Default for PoseSpec {
     fn default() -> Self {
-        PoseSpec { x: -0.9, y: 0.0, yaw_deg: 0.0 }
+        PoseSpec { x: -1.0, y: 0.0, yaw_deg: 0.0 }
     }
 }
 
