@@ -16,11 +16,11 @@ use sha2::Digest;
 const COMMIT: &str = "0123456789abcdef0123456789abcdef01234567";
 
 /// The files of one repository.
-type Files = BTreeMap<String, Vec<u8>>;
+pub type Files = BTreeMap<String, Vec<u8>>;
 
 /// What the fake hub does wrong.
 #[derive(Default, Clone)]
-struct Faults {
+pub struct Faults {
     /// `repo/file`: its first download from byte 0 stops halfway (the connection closes).
     cut_once: Option<String>,
     /// `repo/file`: its body has one byte changed (the ETag keeps the true hash).
@@ -28,13 +28,14 @@ struct Faults {
 }
 
 /// A hub serving `repos` on 127.0.0.1, recording each request as `path range`.
-struct FakeHub {
-    url: String,
+pub struct FakeHub {
+    pub url: String,
     log: Arc<Mutex<Vec<String>>>,
 }
 
 impl FakeHub {
-    fn start(repos: BTreeMap<String, Files>, faults: Faults) -> FakeHub {
+    /// Serves `repos` until the test process ends.
+    pub fn start(repos: BTreeMap<String, Files>, faults: Faults) -> FakeHub {
         let listener = TcpListener::bind("127.0.0.1:0").unwrap();
         let url = format!("http://{}", listener.local_addr().unwrap());
         let log = Arc::new(Mutex::new(Vec::new()));
@@ -150,7 +151,7 @@ fn gunzip(p: &Path) -> Vec<u8> {
 
 /// The test checkpoints as hub repositories: DINOv2 as two safetensors shards with their index,
 /// OWLv2 with its tokenizer as the hub has it (plain vocab.json + merges.txt), SAM2 whole.
-fn repos() -> BTreeMap<String, Files> {
+pub fn repos() -> BTreeMap<String, Files> {
     let w = e2e();
     let dinov2_bytes = read(&w.join("dinov2/model.safetensors"));
     let st = safetensors::SafeTensors::deserialize(&dinov2_bytes).unwrap();

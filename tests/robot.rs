@@ -342,7 +342,7 @@ fn has_interpreter(path: &Path) -> bool {
 
 /// The static CPU binary, copied alone into an empty directory with only the weights beside it
 /// and run with an empty environment: `demo` (bundled photographs), `step`, `serve`, `infer`,
-/// with the same results as the test build's binary.
+/// `sim`, `fetch`, with the same results as the test build's binary.
 #[test]
 fn static_binary_runs_alone() {
     let Some(static_bin) = static_bin() else { return };
@@ -425,6 +425,13 @@ fn static_binary_runs_alone() {
     assert!(dir.path().join("render").join("mask.png").is_file());
     run(&["sim", "rollout", "--scene", "builtin:lab", "--policy", "expert", "--starts", "1:30:0", "--tau-com", "25", "--out", "rollout"], None);
     assert!(dir.path().join("rollout").join("rollouts.json").is_file());
+    // fetch: the hub client (HTTP, the cache, the checks) in the static binary, from a hub on
+    // the loopback address.
+    let hub = crate::fetch::FakeHub::start(crate::fetch::repos(), Default::default());
+    run(&["fetch", "--endpoint", &hub.url, "--out", "fetched", "--only", "sam2,dinov2"], None);
+    let fetched = dir.path().join("fetched");
+    assert_eq!(std::fs::read(fetched.join("sam2/model.safetensors")).unwrap(), std::fs::read(weights().join("sam2/model.safetensors")).unwrap());
+    assert!(fetched.join("dinov2/model.safetensors").is_file(), "shards merged");
 }
 
 /// A short soak: `tools/soak.py` drives the server through good and bad requests of every
