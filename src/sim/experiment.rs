@@ -99,6 +99,10 @@ pub struct ExperimentArgs {
     /// Do not end episodes on collisions.
     #[arg(long)]
     pub no_collisions: bool,
+    /// The learned policy's rows with the auxiliary stop (`on`: the reference's step), without
+    /// it (`off`: rows `NAME-no-aux`, the decoder alone decides when to stop), or both.
+    #[arg(long, value_enum, default_value = "both")]
+    pub aux_stop: AuxStopRows,
     /// Compute device.
     #[arg(long, default_value = "cpu")]
     pub device: String,
@@ -369,6 +373,13 @@ impl Experiment {
             "collisions": self.collisions(),
             "starts": self.args.eval_starts,
         });
+        let mut key = key;
+        if let Driver::Policy { config, .. } = &driver {
+            // Recorded only when off, so that rows made before the choice existed still match.
+            if !config.aux_stop.enabled {
+                key["aux_stop"] = false.into();
+            }
+        }
         let dir = self.out.join("rollouts").join(name);
         let is_expert = matches!(driver, Driver::Expert);
         let totals = self.stage(&format!("rollout:{name}"), key, |x| {
@@ -408,16 +419,21 @@ impl Experiment {
     fn learned_rows(&mut self, label: &str, checkpoint: &Path, all: bool) -> Result<()> {
         let weights = self.policy_dir(label, checkpoint)?;
         let id = tree_identity(checkpoint)?;
-        let driver = Driver::Policy { weights, perception: self.perception(), config: PolicyConfig::default() };
-        let main = self.scene.path.clone();
-        self.rollout_row(label, driver.clone(), id.clone(), &main, Perturbation::default())?;
-        if all {
-            for p in self.args.perturb.clone() {
-                let p = Perturbation::parse(&p)?;
-                self.rollout_row(&format!("{label}+{}", p.label()), driver.clone(), id.clone(), &main, p)?;
-            }
-            for s in self.args.eval_scene.clone() {
-                self.rollout_row(&format!("{label}@{}", scene_name(&s)), driver.clone(), id.clone(), &s, Perturbation::default())?;
+        for &aux in self.args.aux_stop.variants() {
+            let mut config = PolicyConfig::default();
+            config.aux_stop.enabled = aux;
+            let driver = Driver::Policy { weights: weights.clone(), perception: self.perception(), config };
+            let label = if aux { label.to_string() } else { format!("{label}-no-aux") };
+            let main = self.scene.path.clone();
+            self.rollout_row(&label, driver.clone(), id.clone(), &main, Perturbation::default())?;
+            if all {
+                for p in self.args.perturb.clone() {
+                    let p = Perturbation::parse(&p)?;
+                    self.rollout_row(&format!("{label}+{}", p.label()), driver.clone(), id.clone(), &main, p)?;
+                }
+                for s in self.args.eval_scene.clone() {
+                    self.rollout_row(&format!("{label}@{}", scene_name(&s)), driver.clone(), id.clone(), &s, Perturbation::default())?;
+                }
             }
         }
         Ok(())
@@ -572,6 +588,7 @@ impl Experiment {
             ));
         }
         md.push_str("\n`bc` is behavioural cloning at the paper's recipe; `dagger-R` the same decoder after R rounds of DAgger; \
+                     `-no-aux` the same decoder without the auxiliary stop (the decoder alone decides when to stop); \
                      `+P` a rollout under perturbation P; `@S` in another scene. Paths: `rollouts/ROW/paths.png`, per start: `rollouts/ROW/table.txt`.\n");
         md.push_str("\n## Training\n\n| decoder | epochs | chosen epoch | validation accuracy | training accuracy (chosen / final) | final lr | DAgger states |\n|---|---|---|---|---|---|---|\n");
         for t in trainings {
@@ -657,6 +674,7 @@ struct SettingsView {
     eval_starts: String,
     max_steps: usize,
     collisions: bool,
+    aux_stop: AuxStopRows,
     device: String,
     threads: Option<usize>,
     command: Vec<String>,
@@ -684,9 +702,33 @@ impl SettingsView {
             eval_starts: a.eval_starts.clone(),
             max_steps: a.max_steps,
             collisions: !a.no_collisions,
+            aux_stop: a.aux_stop,
             device: a.device.clone(),
             threads: a.threads,
             command: std::env::args().collect(),
+        }
+    }
+}
+
+/// Which auxiliary-stop settings the learned policy's rows are rolled out with.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum, Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum AuxStopRows {
+    /// With it: the reference's step.
+    On,
+    /// Without it.
+    Off,
+    /// Both: each learned row twice.
+    Both,
+}
+
+impl AuxStopRows {
+    /// Whether the auxiliary stop is on, per variant.
+    fn variants(self) -> &'static [bool] {
+        match self {
+            AuxStopRows::On => &[true],
+            AuxStopRows::Off => &[false],
+            AuxStopRows::Both => &[true, false],
         }
     }
 }

@@ -47,6 +47,10 @@ pub struct EpisodeResult {
     pub path: Vec<Pose>,
     /// Actions taken, classes `[x, y, theta]`.
     pub actions: Vec<[usize; 3]>,
+    /// The steps at which the auxiliary stop fired (the action is then stop, whatever the
+    /// decoder said).
+    #[serde(default)]
+    pub aux_stops: Vec<usize>,
 }
 
 impl EpisodeResult {
@@ -70,7 +74,13 @@ impl EpisodeResult {
             object_alignment: translation_success && d_com.is_some_and(|d| d <= tau),
             path,
             actions,
+            aux_stops: Vec::new(),
         }
+    }
+
+    /// ", by the auxiliary stop" when it fired at the episode's last step.
+    fn stopped_by(&self) -> &'static str {
+        if self.stopped && self.steps > 0 && self.aux_stops.contains(&(self.steps - 1)) { ", by the auxiliary stop" } else { "" }
     }
 
     /// Why the episode failed: a cause (`collision`, `no stop`, `position`, `heading`,
@@ -83,10 +93,10 @@ impl EpisodeResult {
             return Some(("no stop", "did not stop within the step limit".into()));
         }
         if !self.translation_success {
-            return Some(("position", format!("stopped {:.2} m from the goal", self.translation_error_m)));
+            return Some(("position", format!("stopped {:.2} m from the goal{}", self.translation_error_m, self.stopped_by())));
         }
         if !self.edge_alignment {
-            return Some(("heading", format!("stopped {:.1}° off the goal's heading", self.yaw_error_deg)));
+            return Some(("heading", format!("stopped {:.1}° off the goal's heading{}", self.yaw_error_deg, self.stopped_by())));
         }
         if !self.object_alignment {
             return Some(("object", format!("target's centre {} px from the goal view's", self.d_com_px.map_or("-".into(), |d| format!("{d:.0}")))));

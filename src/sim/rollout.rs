@@ -241,6 +241,7 @@ impl<'a> Course<'a> {
             collision = collision::hit_at(scene, &pose);
         }
         let mut last_mask: Option<Mask> = None;
+        let mut aux_stops = Vec::new();
         for step in 0..self.max_steps {
             if collision.is_some() {
                 break;
@@ -261,6 +262,9 @@ impl<'a> Course<'a> {
                         Perception::GroundTruth => p.step_with_mask(&views, &self.perturb.mask(&mask, self.seed, index, step))?,
                         Perception::Models => p.step(&views)?,
                     };
+                    if o.aux_stop() {
+                        aux_stops.push(step);
+                    }
                     (o.action, o.episode.is_done())
                 }
             };
@@ -284,7 +288,9 @@ impl<'a> Course<'a> {
             _ => render::target_mask(scene, &pose),
         };
         let d_com = com_distance(&final_mask, &self.goal_mask);
-        Ok(EpisodeResult::score(*start, path, actions, stopped, collision, pose.relative_to(&goal), d_com, self.tau))
+        let mut result = EpisodeResult::score(*start, path, actions, stopped, collision, pose.relative_to(&goal), d_com, self.tau);
+        result.aux_stops = aux_stops;
+        Ok(result)
     }
 }
 
