@@ -336,7 +336,9 @@ fn experiment_runs_resumes_and_refuses_changed_settings() {
     assert!(ok, "experiment: {err}");
     let summary: Value = serde_json::from_str(stdout.trim()).unwrap();
     let rows: Vec<&str> = summary["rows"].as_array().unwrap().iter().map(|r| r["row"].as_str().unwrap()).collect();
-    assert_eq!(rows, ["expert", "bc", "bc+light=0.5", "dagger-1", "dagger-1+light=0.5"], "{stdout}");
+    // Each learned row with the auxiliary stop and without it (`--aux-stop both`, the default).
+    let expected = ["expert", "bc", "bc+light=0.5", "bc-no-aux", "bc-no-aux+light=0.5", "dagger-1", "dagger-1+light=0.5", "dagger-1-no-aux", "dagger-1-no-aux+light=0.5"];
+    assert_eq!(rows, expected, "{stdout}");
     let report = std::fs::read_to_string(out.join("report.md")).unwrap();
     for part in ["## Results", "| expert | expert | default |", "## Training", "## Failures", "## Stages", "## Settings"] {
         assert!(report.contains(part), "report.md lacks {part:?}:\n{report}");
