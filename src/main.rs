@@ -385,6 +385,9 @@ fn run(cli: Cli) -> lastmeter::Result<()> {
             if decoder && decoder_pth.is_none() {
                 return Err(lastmeter::Error::Input("fetch --only decoder: the decoder is not on the hub; give --decoder-pth PATH (a reference .pth)".into()));
             }
+            if !decoder && decoder_pth.is_some() {
+                return Err(lastmeter::Error::Input("fetch: --decoder-pth is given but --only leaves the decoder out; add `decoder` to --only".into()));
+            }
             let models: Vec<String> = if only.is_empty() { lastmeter::fetch::HUB_MODELS.iter().map(|m| m.name.to_string()).collect() } else { only.into_iter().filter(|n| n != "decoder").collect() };
             let opts = lastmeter::fetch::FetchOptions { out: out.clone(), models, revision, endpoint, token, retries, dry_run, force };
             lastmeter::fetch::fetch(&opts, |done| println!("{done}"))?;

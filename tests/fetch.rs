@@ -346,4 +346,7 @@ fn fetch_refuses_what_it_cannot_honestly_use() {
     assert_eq!(entries(&w), ["decoder"]);
     let (ok, _, err) = fetch(&hub.url, &w, &["--only", "decoder"]);
     assert!(!ok && one_line(&err).contains("--decoder-pth"), "{err}");
+    let pth = pth.join("decoder.pth");
+    let (ok, _, err) = fetch(&hub.url, &w, &["--only", "sam2", "--decoder-pth", pth.to_str().unwrap()]);
+    assert!(!ok && one_line(&err).contains("leaves the decoder out"), "{err}");
 }
