@@ -10,7 +10,10 @@
 //! The name mapping itself lives next to each model (one table per model), so
 //! this file knows nothing about any architecture.
 
+use std::cell::RefCell;
 use std::collections::BTreeMap;
+use std::rc::Rc;
+use std::sync::{Arc, Mutex};
 use std::path::{Path, PathBuf};
 
 use burn::tensor::{DType, Device, Int, Tensor, TensorCreationOptions, TensorData};
@@ -257,10 +260,15 @@ impl TensorFile {
 
     /// Errors if any tensor was left untaken.
     pub fn finish(self) -> Result<()> {
+        self.check_used()
+    }
+
+    /// Errors if any tensor is still untaken.
+    fn check_used(&self) -> Result<()> {
         if self.tensors.is_empty() {
             Ok(())
         } else {
-            Err(Error::UnexpectedTensors { path: self.path, keys: self.tensors.into_keys().collect() })
+            Err(Error::UnexpectedTensors { path: self.path.clone(), keys: self.remaining() })
         }
     }
 }
@@ -280,28 +288,72 @@ fn read_at(file: &std::fs::File, buf: &mut [u8], offset: u64) -> std::io::Result
     f.read_exact(buf)
 }
 
-/// Model weights on a device: a [`TensorFile`] plus the device to put tensors on.
-#[derive(Debug)]
+/// `name` inside the dot-joined scope `prefix` (`""`: the top).
+fn scoped(prefix: &str, name: impl std::fmt::Display) -> String {
+    if prefix.is_empty() { name.to_string() } else { format!("{prefix}.{name}") }
+}
+
+/// Model weights on a device: a [`TensorFile`] plus the device to put tensors on, seen from one
+/// scope of the module tree.
+///
+/// Names are taken inside the scope: as candle's `VarBuilder::pp`, `w.pp("mlp").pp("fc1")` is
+/// the same weights seen from `mlp.fc1`, so a layer's loader reads `weight` and `bias` of the
+/// scope it is given, and an error names the whole key. Scopes share the file (taking a tensor
+/// through one takes it for all), so a loader can hand several to its parts in one expression.
+#[derive(Debug, Clone)]
 pub struct Weights {
-    file: TensorFile,
+    file: Arc<Mutex<TensorFile>>,
     device: Device,
     /// The float dtype of the tensors made from it; `None`: the device's default.
     dtype: Option<DType>,
     /// `config.json` and the fields it lacks (their defaults were used), named when the tensors
     /// do not fit: a missing field, not a shape, is then what to fix.
     defaulted: Option<(PathBuf, Vec<(String, serde_json::Value)>)>,
+    /// The scope, dot-joined (`vision_model.encoder.layers.3`; `""`: the top).
+    prefix: String,
 }
 
 impl Weights {
     /// Weights from a tensor file, to be placed on `device`.
     pub fn new(file: TensorFile, device: &Device) -> Self {
-        Weights { file, device: device.clone(), dtype: None, defaulted: None }
+        Weights { file: Arc::new(Mutex::new(file)), device: device.clone(), dtype: None, defaulted: None, prefix: String::new() }
     }
 
-    /// From here on, float tensors in `dtype` whatever the device's default (`None`: the
-    /// default again). The score decoder loads in f32 under `--precision f16`.
-    pub fn set_dtype(&mut self, dtype: Option<DType>) {
-        self.dtype = dtype;
+    /// The same weights seen from the scope `name` inside this one (a module path such as
+    /// `encoder.layers`, or a layer index).
+    pub fn pp(&self, name: impl std::fmt::Display) -> Weights {
+        Weights { prefix: scoped(&self.prefix, name), defaulted: None, ..self.clone() }
+    }
+
+    /// `name` inside this scope: the key in the file.
+    pub fn key(&self, name: &str) -> String {
+        scoped(&self.prefix, name)
+    }
+
+    /// The file, locked (scopes only share it within one loader's thread, so never contended).
+    fn file(&self) -> std::sync::MutexGuard<'_, TensorFile> {
+        self.file.lock().unwrap_or_else(std::sync::PoisonError::into_inner)
+    }
+
+    /// Whether the file holds `name` (inside this scope), for optional tensors.
+    pub fn contains(&self, name: &str) -> bool {
+        self.file().contains(&self.key(name))
+    }
+
+    /// The keys of the file not yet taken (whole keys, whatever the scope).
+    pub fn remaining(&self) -> Vec<String> {
+        self.file().remaining()
+    }
+
+    /// The stored shape of `name` (inside this scope), if the file holds it.
+    pub fn shape_of(&self, name: &str) -> Option<Vec<usize>> {
+        self.file().shape_of(&self.key(name)).map(<[usize]>::to_vec)
+    }
+
+    /// The same weights, making float tensors in `dtype` whatever the device's default (`None`:
+    /// the default again). The score decoder loads in f32 under `--precision f16`.
+    pub fn with_dtype(&self, dtype: Option<DType>) -> Weights {
+        Weights { dtype, ..self.clone() }
     }
 
     /// Where and how its float tensors are made: the device, and the dtype if one is set.
@@ -317,39 +369,35 @@ impl Weights {
         &self.device
     }
 
-    /// The underlying file (to probe for optional tensors).
-    pub fn file(&self) -> &TensorFile {
-        &self.file
-    }
-
-    /// Takes `key` with exactly `shape` as an f32 tensor on the device.
-    pub fn tensor<const D: usize>(&mut self, key: &str, shape: [usize; D]) -> Result<Tensor<D>> {
+    /// Takes `key` (inside this scope) with exactly `shape` as an f32 tensor on the device.
+    pub fn tensor<const D: usize>(&self, key: &str, shape: [usize; D]) -> Result<Tensor<D>> {
         self.tensor_as(key, &shape, shape)
     }
 
     /// Like [`Weights::tensor`] but always f32, whatever the device's default float dtype
     /// (the weights of the ops `nn::half` keeps in f32).
-    pub fn tensor_f32<const D: usize>(&mut self, key: &str, shape: [usize; D]) -> Result<Tensor<D>> {
-        let data = self.file.take_f32(key, &shape)?;
+    pub fn tensor_f32<const D: usize>(&self, key: &str, shape: [usize; D]) -> Result<Tensor<D>> {
+        let data = self.host(key, &shape)?;
         Ok(Tensor::from_data(TensorData::new(data, shape), (&self.device, DType::F32)))
     }
 
     /// Like [`Weights::tensor`] but reshaped: for tensors stored with extra unit
     /// dimensions (e.g. `cls_token` as `[1, 1, D]`).
-    pub fn tensor_as<const D: usize>(&mut self, key: &str, stored: &[usize], shape: [usize; D]) -> Result<Tensor<D>> {
-        let data = self.file.take_f32(key, stored)?;
+    pub fn tensor_as<const D: usize>(&self, key: &str, stored: &[usize], shape: [usize; D]) -> Result<Tensor<D>> {
+        let data = self.host(key, stored)?;
         Ok(Tensor::from_data(TensorData::new(data, shape), self.options()))
     }
 
-    /// Takes `key` with exactly `shape` as host f32 data (for weights that are
-    /// rearranged before they go to the device).
-    pub fn host(&mut self, key: &str, shape: &[usize]) -> Result<Vec<f32>> {
-        self.file.take_f32(key, shape)
+    /// Takes `key` (inside this scope) with exactly `shape` as host f32 data (for weights that
+    /// are rearranged before they go to the device).
+    pub fn host(&self, key: &str, shape: &[usize]) -> Result<Vec<f32>> {
+        let key = self.key(key);
+        self.file().take_f32(&key, shape)
     }
 
-    /// Errors if the file holds tensors that were not loaded.
+    /// Errors if the file holds tensors that were not loaded (through any scope).
     pub fn finish(self) -> Result<()> {
-        self.file.finish()
+        self.file().check_used()
     }
 
     /// A model built by `load` from these weights, which must then all be used: a tensor left
@@ -370,6 +418,45 @@ impl Weights {
         let model = load(&mut self).map_err(&explain)?;
         self.finish().map_err(explain)?;
         Ok(model)
+    }
+}
+
+/// Tensor names and shapes of a checkpoint, listed in the scopes its loader reads them in, as
+/// [`Weights::pp`] (for random checkpoints: the list's order is the order values are drawn in).
+#[derive(Debug, Clone, Default)]
+pub struct ShapeList {
+    list: Rc<RefCell<Vec<(String, Vec<usize>)>>>,
+    prefix: String,
+}
+
+impl ShapeList {
+    /// The same list seen from the scope `name` inside this one.
+    pub fn pp(&self, name: impl std::fmt::Display) -> ShapeList {
+        ShapeList { list: Rc::clone(&self.list), prefix: scoped(&self.prefix, name) }
+    }
+
+    /// `name` (inside this scope) with `shape`.
+    pub fn add(&self, name: &str, shape: impl Into<Vec<usize>>) {
+        self.list.borrow_mut().push((scoped(&self.prefix, name), shape.into()));
+    }
+
+    /// A PyTorch linear `name`: `weight` `[d_out, d_in]`, then `bias` `[d_out]`.
+    pub fn linear(&self, name: impl std::fmt::Display, d_in: usize, d_out: usize) {
+        let s = self.pp(name);
+        s.add("weight", [d_out, d_in]);
+        s.add("bias", [d_out]);
+    }
+
+    /// A norm `name`: `weight`, then `bias`, both `[d]`.
+    pub fn norm(&self, name: impl std::fmt::Display, d: usize) {
+        let s = self.pp(name);
+        s.add("weight", [d]);
+        s.add("bias", [d]);
+    }
+
+    /// Everything listed through this list and its scopes.
+    pub fn into_vec(self) -> Vec<(String, Vec<usize>)> {
+        self.list.borrow().clone()
     }
 }
 

@@ -20,7 +20,7 @@ use burn::tensor::activation::silu;
 use burn::tensor::{DType, Device, Tensor};
 use serde::{Deserialize, Serialize};
 
-use crate::checkpoint::{Checkpoint, TensorFile, Weights, random_file, to_device};
+use crate::checkpoint::{Checkpoint, ShapeList, TensorFile, Weights, random_file, to_device};
 use crate::error::{Error, Result};
 use crate::nn::{Linear, half};
 
@@ -126,10 +126,10 @@ impl ScoreDecoder {
     /// Loads from weights with the PyTorch state-dict names; the caller checks that every tensor was used ([`Weights::build`] does).
     /// Always f32, whatever the device's default (`--precision f16`): it makes the decision, costs
     /// ~36 MFLOP per sample at the released size, and its box inputs are unnormalised panorama pixels, which f16 rounds to 1-2 px.
-    pub fn load(w: &mut Weights, config: DecoderConfig) -> Result<Self> {
-        w.set_dtype(Some(DType::F32));
+    pub fn load(w: &Weights, config: DecoderConfig) -> Result<Self> {
+        let w = &w.with_dtype(Some(DType::F32));
         let [b0, b2, f1, f2, f3, f4, hx, hy, hr] = config.layers();
-        let lin = |w: &mut Weights, (p, i, o): (&str, usize, usize)| Linear::load(w, p, i, o, true);
+        let lin = |w: &Weights, (p, i, o): (&str, usize, usize)| Linear::load(&w.pp(p), i, o, true);
         Ok(ScoreDecoder {
             config,
             box_fc0: lin(w, b0)?,
@@ -255,7 +255,9 @@ pub fn random_layer_scale(prefix: &str, d_in: usize) -> f32 {
 pub fn random_checkpoint(config: &DecoderConfig, seed: u64) -> TensorFile {
     let mut tensors = std::collections::BTreeMap::new();
     for (i, (prefix, d_in, d_out)) in config.layers().into_iter().enumerate() {
-        let shapes = [(format!("{prefix}.weight"), vec![d_out, d_in]), (format!("{prefix}.bias"), vec![d_out])];
+        let list = ShapeList::default();
+        list.linear(prefix, d_in, d_out);
+        let shapes = list.into_vec();
         let mut f = random_file(&shapes, seed.wrapping_add(i as u64), random_layer_scale(prefix, d_in));
         for (name, _) in &shapes {
             tensors.insert(name.clone(), f.take(name, &[]).expect("just generated"));

@@ -11,7 +11,7 @@ use std::sync::Mutex;
 use burn::tensor::{Device, Tensor};
 use serde::{Deserialize, Serialize};
 
-use crate::checkpoint::{Checkpoint, Weights, to_device};
+use crate::checkpoint::{Checkpoint, ShapeList, Weights, to_device};
 use crate::error::{Error, Result};
 use crate::nn::attention::{Operand, multi_head};
 use crate::nn::interpolate::{Filter, resize};
@@ -155,15 +155,14 @@ const LAYER_KEYS: &[(&str, &str)] = &[
     ("mlp.weights_out", "mlp.down_proj"),
 ];
 
-/// The key of `name` (hub spelling) under `prefix` as this file spells it.
-fn layer_key(w: &Weights, prefix: &str, name: &str) -> String {
-    let hub = format!("{prefix}.{name}");
-    if w.file().contains(&format!("{hub}.weight")) {
-        return hub;
+/// The name of `name` (hub spelling) inside the block `w` is in, as this file spells it.
+fn layer_key(w: &Weights, name: &'static str) -> &'static str {
+    if w.pp(name).contains("weight") {
+        return name;
     }
     match LAYER_KEYS.iter().find(|(h, _)| *h == name) {
-        Some((_, new)) if w.file().contains(&format!("{prefix}.{new}.weight")) => format!("{prefix}.{new}"),
-        _ => hub,
+        Some(&(_, new)) if w.pp(new).contains("weight") => new,
+        _ => name,
     }
 }
 
@@ -212,37 +211,39 @@ struct Block {
 }
 
 impl Block {
-    fn load(w: &mut Weights, prefix: &str, cfg: &Dinov2Config) -> Result<Self> {
+    /// Loads the block of the scope `w` is in (`encoder.layer.I`).
+    fn load(w: &Weights, cfg: &Dinov2Config) -> Result<Self> {
         let d = cfg.hidden_size;
         let eps = cfg.layer_norm_eps;
-        let q = layer_key(w, prefix, "attention.attention.query");
-        let k = layer_key(w, prefix, "attention.attention.key");
-        let v = layer_key(w, prefix, "attention.attention.value");
-        let o = layer_key(w, prefix, "attention.output.dense");
+        let q = layer_key(w, "attention.attention.query");
+        let k = layer_key(w, "attention.attention.key");
+        let v = layer_key(w, "attention.attention.value");
+        let o = layer_key(w, "attention.output.dense");
         let hidden = cfg.ffn_hidden();
         let ffn = if cfg.use_swiglu_ffn {
-            let weights_in = if w.file().contains(&format!("{prefix}.mlp.weights_in.weight")) {
-                Linear::load(w, &format!("{prefix}.mlp.weights_in"), d, 2 * hidden, true)?
+            let mlp = w.pp("mlp");
+            let weights_in = if mlp.contains("weights_in.weight") {
+                Linear::load(&mlp.pp("weights_in"), d, 2 * hidden, true)?
             } else {
-                Linear::load_fused(w, &[&format!("{prefix}.mlp.gate_proj"), &format!("{prefix}.mlp.up_proj")], d, hidden, true)?
+                Linear::load_fused(&mlp, &["gate_proj", "up_proj"], d, hidden, true)?
             };
-            let out = layer_key(w, prefix, "mlp.weights_out");
-            Ffn::SwiGlu { weights_in, weights_out: Linear::load(w, &out, hidden, d, true)?, hidden }
+            let out = layer_key(w, "mlp.weights_out");
+            Ffn::SwiGlu { weights_in, weights_out: Linear::load(&w.pp(out), hidden, d, true)?, hidden }
         } else {
             Ffn::Mlp {
-                fc1: Linear::load(w, &format!("{prefix}.mlp.fc1"), d, hidden, true)?,
-                fc2: Linear::load(w, &format!("{prefix}.mlp.fc2"), hidden, d, true)?,
+                fc1: Linear::load(&w.pp("mlp.fc1"), d, hidden, true)?,
+                fc2: Linear::load(&w.pp("mlp.fc2"), hidden, d, true)?,
                 act: Activation::from_name(&cfg.hidden_act).expect("validated"),
             }
         };
         let device = w.device().clone();
-        let ls1 = w.host(&format!("{prefix}.layer_scale1.lambda1"), &[d])?;
-        let ls2 = w.host(&format!("{prefix}.layer_scale2.lambda1"), &[d])?;
+        let ls1 = w.host("layer_scale1.lambda1", &[d])?;
+        let ls2 = w.host("layer_scale2.lambda1", &[d])?;
         Ok(Block {
-            norm1: LayerNorm::load(w, &format!("{prefix}.norm1"), d, eps)?,
-            qkv: Linear::load_fused(w, &[&q, &k, &v], d, d, cfg.qkv_bias)?,
-            proj: Linear::load(w, &o, d, d, true)?.with_scale(ls1, &device),
-            norm2: LayerNorm::load(w, &format!("{prefix}.norm2"), d, eps)?,
+            norm1: LayerNorm::load(&w.pp("norm1"), d, eps)?,
+            qkv: Linear::load_fused(w, &[q, k, v], d, d, cfg.qkv_bias)?,
+            proj: Linear::load(&w.pp(o), d, d, true)?.with_scale(ls1, &device),
+            norm2: LayerNorm::load(&w.pp("norm2"), d, eps)?,
             ffn: ffn.with_scale(ls2, &device),
             heads: cfg.num_attention_heads,
         })
@@ -294,7 +295,7 @@ impl Dinov2Model {
     }
 
     /// Loads from weights with hub key names; the caller checks that every tensor was used ([`Weights::build`] does).
-    pub fn load(w: &mut Weights, config: Dinov2Config) -> Result<Self> {
+    pub fn load(w: &Weights, config: Dinov2Config) -> Result<Self> {
         let d = config.hidden_size;
         let c = config.num_channels;
         let (ph, pw) = config.patch_size.hw();
@@ -305,7 +306,7 @@ impl Dinov2Model {
         let patch_embed = Linear::from_pytorch(conv, Some(conv_b), c * ph * pw, d, &device);
         let cls_token = w.tensor("embeddings.cls_token", [1, 1, d])?;
         // Only used for masked-image pre-training, which inference never does.
-        if w.file().contains("embeddings.mask_token") {
+        if w.contains("embeddings.mask_token") {
             w.host("embeddings.mask_token", &[1, d])?;
         }
         let r = config.num_register_tokens;
@@ -313,16 +314,16 @@ impl Dinov2Model {
             Some(w.tensor("embeddings.register_tokens", [1, r, d])?)
         } else {
             // transformers keeps an empty `[1, 0, D]` parameter when there are no registers.
-            if w.file().contains("embeddings.register_tokens") {
+            if w.contains("embeddings.register_tokens") {
                 w.host("embeddings.register_tokens", &[1, 0, d])?;
             }
             None
         };
         let pos_host = w.host("embeddings.position_embeddings", &[1, 1 + gh * gw, d])?;
         let blocks = (0..config.num_hidden_layers)
-            .map(|i| Block::load(w, &format!("encoder.layer.{i}"), &config))
+            .map(|i| Block::load(&w.pp("encoder.layer").pp(i), &config))
             .collect::<Result<Vec<_>>>()?;
-        let layernorm = LayerNorm::load(w, "layernorm", d, config.layer_norm_eps)?;
+        let layernorm = LayerNorm::load(&w.pp("layernorm"), d, config.layer_norm_eps)?;
         Ok(Dinov2Model {
             config,
             patch_embed,
@@ -448,35 +449,30 @@ pub fn random_checkpoint(cfg: &Dinov2Config, seed: u64) -> crate::checkpoint::Te
     let (ph, pw) = cfg.patch_size.hw();
     let (gh, gw) = cfg.trained_grid();
     let h = cfg.ffn_hidden();
-    let mut shapes: Vec<(String, Vec<usize>)> = vec![
-        ("embeddings.patch_embeddings.projection.weight".into(), vec![d, cfg.num_channels, ph, pw]),
-        ("embeddings.patch_embeddings.projection.bias".into(), vec![d]),
-        ("embeddings.cls_token".into(), vec![1, 1, d]),
-        ("embeddings.mask_token".into(), vec![1, d]),
-        ("embeddings.position_embeddings".into(), vec![1, 1 + gh * gw, d]),
-        ("layernorm.weight".into(), vec![d]),
-        ("layernorm.bias".into(), vec![d]),
-    ];
+    let s = ShapeList::default();
+    s.add("embeddings.patch_embeddings.projection.weight", [d, cfg.num_channels, ph, pw]);
+    s.add("embeddings.patch_embeddings.projection.bias", [d]);
+    s.add("embeddings.cls_token", [1, 1, d]);
+    s.add("embeddings.mask_token", [1, d]);
+    s.add("embeddings.position_embeddings", [1, 1 + gh * gw, d]);
+    s.norm("layernorm", d);
     if cfg.num_register_tokens > 0 {
-        shapes.push(("embeddings.register_tokens".into(), vec![1, cfg.num_register_tokens, d]));
+        s.add("embeddings.register_tokens", [1, cfg.num_register_tokens, d]);
     }
     for i in 0..cfg.num_hidden_layers {
-        let p = format!("encoder.layer.{i}");
+        let p = s.pp("encoder.layer").pp(i);
         for n in ["attention.attention.query", "attention.attention.key", "attention.attention.value", "attention.output.dense"] {
-            shapes.push((format!("{p}.{n}.weight"), vec![d, d]));
-            shapes.push((format!("{p}.{n}.bias"), vec![d]));
+            p.linear(n, d, d);
         }
         for n in ["norm1", "norm2"] {
-            shapes.push((format!("{p}.{n}.weight"), vec![d]));
-            shapes.push((format!("{p}.{n}.bias"), vec![d]));
+            p.norm(n, d);
         }
-        shapes.push((format!("{p}.layer_scale1.lambda1"), vec![d]));
-        shapes.push((format!("{p}.layer_scale2.lambda1"), vec![d]));
+        p.add("layer_scale1.lambda1", [d]);
+        p.add("layer_scale2.lambda1", [d]);
         let (a, b, wi) = if cfg.use_swiglu_ffn { ("weights_in", "weights_out", 2 * h) } else { ("fc1", "fc2", h) };
-        shapes.push((format!("{p}.mlp.{a}.weight"), vec![wi, d]));
-        shapes.push((format!("{p}.mlp.{a}.bias"), vec![wi]));
-        shapes.push((format!("{p}.mlp.{b}.weight"), vec![d, h]));
-        shapes.push((format!("{p}.mlp.{b}.bias"), vec![d]));
+        let mlp = p.pp("mlp");
+        mlp.linear(a, d, wi);
+        mlp.linear(b, h, d);
     }
-    crate::checkpoint::random_file(&shapes, seed, 0.02)
+    crate::checkpoint::random_file(&s.into_vec(), seed, 0.02)
 }

@@ -19,11 +19,11 @@ pub struct LayerNorm {
 }
 
 impl LayerNorm {
-    /// Loads `{prefix}.weight` and `{prefix}.bias`, both `[d]`.
-    pub fn load(w: &mut Weights, prefix: &str, d: usize, eps: f64) -> Result<Self> {
+    /// Loads `weight` and `bias`, both `[d]`, of the scope `w` is in.
+    pub fn load(w: &Weights, d: usize, eps: f64) -> Result<Self> {
         Ok(LayerNorm {
-            weight: Param::from_tensor(w.tensor_f32(&format!("{prefix}.weight"), [d])?),
-            bias: Param::from_tensor(w.tensor_f32(&format!("{prefix}.bias"), [d])?),
+            weight: Param::from_tensor(w.tensor_f32("weight", [d])?),
+            bias: Param::from_tensor(w.tensor_f32("bias", [d])?),
             eps,
         })
     }

@@ -47,26 +47,29 @@ pub(crate) fn transpose(w: &[f32], rows: usize, cols: usize) -> Vec<f32> {
 }
 
 impl Linear {
-    /// Loads `{prefix}.weight` `[d_out, d_in]` and, if `bias`, `{prefix}.bias` `[d_out]`.
-    pub fn load(w: &mut Weights, prefix: &str, d_in: usize, d_out: usize, bias: bool) -> Result<Self> {
-        let weight = w.host(&format!("{prefix}.weight"), &[d_out, d_in])?;
-        let bias = if bias { Some(w.host(&format!("{prefix}.bias"), &[d_out])?) } else { None };
+    /// Loads `weight` `[d_out, d_in]` and, if `bias`, `bias` `[d_out]` of the scope `w` is in
+    /// (`Linear::load(&w.pp("fc1"), ..)`).
+    pub fn load(w: &Weights, d_in: usize, d_out: usize, bias: bool) -> Result<Self> {
+        let weight = w.host("weight", &[d_out, d_in])?;
+        let bias = if bias { Some(w.host("bias", &[d_out])?) } else { None };
         Ok(Self::from_pytorch(weight, bias, d_in, d_out, w.options()))
     }
 
     /// Several PyTorch linears on the same input fused into one (their outputs
     /// concatenated), e.g. separate q/k/v projections into one matmul.
-    pub fn load_fused(w: &mut Weights, prefixes: &[&str], d_in: usize, d_out: usize, bias: bool) -> Result<Self> {
-        let mut weight = Vec::with_capacity(prefixes.len() * d_in * d_out);
-        let mut biases = Vec::with_capacity(prefixes.len() * d_out);
-        for p in prefixes {
-            weight.extend(w.host(&format!("{p}.weight"), &[d_out, d_in])?);
+    /// The `names` are scopes inside the one `w` is in.
+    pub fn load_fused(w: &Weights, names: &[&str], d_in: usize, d_out: usize, bias: bool) -> Result<Self> {
+        let mut weight = Vec::with_capacity(names.len() * d_in * d_out);
+        let mut biases = Vec::with_capacity(names.len() * d_out);
+        for &name in names {
+            let p = w.pp(name);
+            weight.extend(p.host("weight", &[d_out, d_in])?);
             if bias {
-                biases.extend(w.host(&format!("{p}.bias"), &[d_out])?);
+                biases.extend(p.host("bias", &[d_out])?);
             }
         }
         let bias = bias.then_some(biases);
-        Ok(Self::from_pytorch(weight, bias, d_in, prefixes.len() * d_out, w.options()))
+        Ok(Self::from_pytorch(weight, bias, d_in, names.len() * d_out, w.options()))
     }
 
     /// From host data in PyTorch layout (`weight` `[d_out, d_in]`), onto `&device` (its default

@@ -5,7 +5,7 @@
 
 use burn::tensor::Tensor;
 
-use crate::checkpoint::Weights;
+use crate::checkpoint::{ShapeList, Weights};
 use crate::error::Result;
 use crate::nn::attention::{AttnMask, Operand, multi_head};
 use crate::nn::{Activation, LayerNorm, Linear};
@@ -59,32 +59,31 @@ pub struct Encoder {
 }
 
 impl Encoder {
-    /// Loads `{prefix}.layers.{i}.*` for every layer.
-    pub fn load(w: &mut Weights, prefix: &str, dims: EncoderDims) -> Result<Self> {
+    /// Loads `layers.{i}.*` of the scope `w` is in, for every layer.
+    pub fn load(w: &Weights, dims: EncoderDims) -> Result<Self> {
         let d = dims.hidden;
         let layers = (0..dims.layers)
             .map(|i| {
-                let p = format!("{prefix}.layers.{i}");
+                let p = w.pp("layers").pp(i);
                 let [q, k, v, o, ln1, fc1, fc2, ln2] = LAYER_KEYS;
                 Ok(Layer {
-                    layer_norm1: LayerNorm::load(w, &format!("{p}.{ln1}"), d, dims.eps)?,
-                    qkv: Linear::load_fused(w, &[&format!("{p}.{q}"), &format!("{p}.{k}"), &format!("{p}.{v}")], d, d, true)?,
-                    out_proj: Linear::load(w, &format!("{p}.{o}"), d, d, true)?,
-                    layer_norm2: LayerNorm::load(w, &format!("{p}.{ln2}"), d, dims.eps)?,
-                    fc1: Linear::load(w, &format!("{p}.{fc1}"), d, dims.intermediate, true)?,
-                    fc2: Linear::load(w, &format!("{p}.{fc2}"), dims.intermediate, d, true)?,
+                    layer_norm1: LayerNorm::load(&p.pp(ln1), d, dims.eps)?,
+                    qkv: Linear::load_fused(&p, &[q, k, v], d, d, true)?,
+                    out_proj: Linear::load(&p.pp(o), d, d, true)?,
+                    layer_norm2: LayerNorm::load(&p.pp(ln2), d, dims.eps)?,
+                    fc1: Linear::load(&p.pp(fc1), d, dims.intermediate, true)?,
+                    fc2: Linear::load(&p.pp(fc2), dims.intermediate, d, true)?,
                 })
             })
             .collect::<Result<Vec<_>>>()?;
         Ok(Encoder { layers, dims })
     }
 
-    /// Names and shapes of every tensor under `prefix` (for random checkpoints).
-    pub fn shapes(prefix: &str, dims: EncoderDims) -> Vec<(String, Vec<usize>)> {
+    /// Lists its tensors in `s` (for random checkpoints).
+    pub fn shapes(s: &ShapeList, dims: EncoderDims) {
         let (d, m) = (dims.hidden, dims.intermediate);
-        let mut v = Vec::new();
         for i in 0..dims.layers {
-            let p = format!("{prefix}.layers.{i}");
+            let p = s.pp("layers").pp(i);
             for key in LAYER_KEYS {
                 let (weight, bias) = match key {
                     "layer_norm1" | "layer_norm2" => (vec![d], vec![d]),
@@ -92,11 +91,11 @@ impl Encoder {
                     "mlp.fc2" => (vec![d, m], vec![d]),
                     _ => (vec![d, d], vec![d]),
                 };
-                v.push((format!("{p}.{key}.weight"), weight));
-                v.push((format!("{p}.{key}.bias"), bias));
+                let p = p.pp(key);
+                p.add("weight", weight);
+                p.add("bias", bias);
             }
         }
-        v
     }
 
     /// Runs all layers on `x` `[B, N, D]`; `mask` `[B, 1, N, N]` is true where a query may

@@ -24,12 +24,12 @@ pub struct MlpHead {
 }
 
 impl MlpHead {
-    /// Loads `{prefix}.dense{0,1,2}` for width `d` and `out` outputs.
-    pub fn load(w: &mut Weights, prefix: &str, d: usize, out: usize) -> Result<Self> {
+    /// Loads `dense{0,1,2}` of the scope `w` is in, for width `d` and `out` outputs.
+    pub fn load(w: &Weights, d: usize, out: usize) -> Result<Self> {
         Ok(MlpHead {
-            dense0: Linear::load(w, &format!("{prefix}.dense0"), d, d, true)?,
-            dense1: Linear::load(w, &format!("{prefix}.dense1"), d, d, true)?,
-            dense2: Linear::load(w, &format!("{prefix}.dense2"), d, out, true)?,
+            dense0: Linear::load(&w.pp("dense0"), d, d, true)?,
+            dense1: Linear::load(&w.pp("dense1"), d, d, true)?,
+            dense2: Linear::load(&w.pp("dense2"), d, out, true)?,
         })
     }
 
@@ -48,12 +48,12 @@ pub struct ClassHead {
 }
 
 impl ClassHead {
-    /// Loads `class_head.*`: image width `d_vision`, query width `d_text`.
-    pub fn load(w: &mut Weights, d_vision: usize, d_text: usize) -> Result<Self> {
+    /// Loads the scope `w` is in (`class_head`): image width `d_vision`, query width `d_text`.
+    pub fn load(w: &Weights, d_vision: usize, d_text: usize) -> Result<Self> {
         Ok(ClassHead {
-            dense0: Linear::load(w, "class_head.dense0", d_vision, d_text, true)?,
-            logit_shift: Linear::load(w, "class_head.logit_shift", d_vision, 1, true)?,
-            logit_scale: Linear::load(w, "class_head.logit_scale", d_vision, 1, true)?,
+            dense0: Linear::load(&w.pp("dense0"), d_vision, d_text, true)?,
+            logit_shift: Linear::load(&w.pp("logit_shift"), d_vision, 1, true)?,
+            logit_scale: Linear::load(&w.pp("logit_scale"), d_vision, 1, true)?,
         })
     }
 

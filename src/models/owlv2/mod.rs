@@ -31,7 +31,7 @@ pub use config::{Owlv2Config, Owlv2TextConfig, Owlv2VisionConfig};
 pub use text::{TextEmbeds, TextInput};
 pub use tokenizer::ClipTokenizer;
 
-use crate::checkpoint::{Checkpoint, TensorFile, Weights};
+use crate::checkpoint::{Checkpoint, ShapeList, TensorFile, Weights};
 use crate::error::{Error, Result};
 use crate::nn::LayerNorm;
 use heads::{ClassHead, MlpHead};
@@ -93,19 +93,19 @@ impl Owlv2ForObjectDetection {
     }
 
     /// Loads from weights with hub key names; the caller checks that every tensor was used ([`Weights::build`] does).
-    pub fn load(w: &mut Weights, config: Owlv2Config) -> Result<Self> {
+    pub fn load(w: &Weights, config: Owlv2Config) -> Result<Self> {
         let dv = config.vision_config.hidden_size;
         let dt = config.text_config.hidden_size;
         let device = w.device().clone();
         let text = TextTower::load(w, &config.text_config, config.projection_dim)?;
         let vision = VisionTower::load(w, &config.vision_config)?;
         let [ln, visual_projection, logit_scale] = TOP_KEYS;
-        let layer_norm = LayerNorm::load(w, ln, dv, config.vision_config.layer_norm_eps)?;
+        let layer_norm = LayerNorm::load(&w.pp(ln), dv, config.vision_config.layer_norm_eps)?;
         w.host(visual_projection, &[config.projection_dim, dv])?;
         w.host(logit_scale, &[])?;
-        let class_head = ClassHead::load(w, dv, dt)?;
-        let box_head = MlpHead::load(w, "box_head", dv, 4)?;
-        let objectness_head = MlpHead::load(w, "objectness_head", dv, 1)?;
+        let class_head = ClassHead::load(&w.pp("class_head"), dv, dt)?;
+        let box_head = MlpHead::load(&w.pp("box_head"), dv, 4)?;
+        let objectness_head = MlpHead::load(&w.pp("objectness_head"), dv, 1)?;
         let g = config.vision_config.grid();
         Ok(Owlv2ForObjectDetection {
             box_bias: heads::box_bias_tensor(g, g, &device),
@@ -185,12 +185,12 @@ impl Owlv2ForObjectDetection {
 pub fn random_checkpoint(cfg: &Owlv2Config, seed: u64) -> TensorFile {
     let dv = cfg.vision_config.hidden_size;
     let dt = cfg.text_config.hidden_size;
-    let mut shapes = TextTower::shapes(&cfg.text_config, cfg.projection_dim);
-    shapes.extend(VisionTower::shapes(&cfg.vision_config));
-    shapes.push(("layer_norm.weight".into(), vec![dv]));
-    shapes.push(("layer_norm.bias".into(), vec![dv]));
-    shapes.push(("owlv2.visual_projection.weight".into(), vec![cfg.projection_dim, dv]));
-    shapes.push(("owlv2.logit_scale".into(), vec![]));
+    let s = ShapeList::default();
+    TextTower::shapes(&s, &cfg.text_config, cfg.projection_dim);
+    VisionTower::shapes(&s, &cfg.vision_config);
+    s.norm("layer_norm", dv);
+    s.add("owlv2.visual_projection.weight", [cfg.projection_dim, dv]);
+    s.add("owlv2.logit_scale", Vec::new());
     for (head, layers) in heads::HEAD_KEYS {
         for layer in *layers {
             let out = match (*head, *layer) {
@@ -200,9 +200,8 @@ pub fn random_checkpoint(cfg: &Owlv2Config, seed: u64) -> TensorFile {
                 ("objectness_head", "dense2") => 1,
                 _ => dv,
             };
-            shapes.push((format!("{head}.{layer}.weight"), vec![out, dv]));
-            shapes.push((format!("{head}.{layer}.bias"), vec![out]));
+            s.pp(head).linear(layer, dv, out);
         }
     }
-    crate::checkpoint::random_file(&shapes, seed, 0.02)
+    crate::checkpoint::random_file(&s.into_vec(), seed, 0.02)
 }

@@ -11,7 +11,7 @@ use burn::tensor::{Device, Int, Tensor, TensorData};
 
 use super::config::Owlv2TextConfig;
 use super::encoder::{Encoder, EncoderDims};
-use crate::checkpoint::{Weights, to_device};
+use crate::checkpoint::{ShapeList, Weights, to_device};
 use crate::error::{Error, Result};
 use crate::nn::attention::AttnMask;
 use crate::nn::{Activation, LayerNorm, Linear};
@@ -112,32 +112,30 @@ pub struct TextTower {
 
 impl TextTower {
     /// Loads `owlv2.text_model.*` and `owlv2.text_projection.weight`.
-    pub fn load(w: &mut Weights, cfg: &Owlv2TextConfig, projection_dim: usize) -> Result<Self> {
+    pub fn load(w: &Weights, cfg: &Owlv2TextConfig, projection_dim: usize) -> Result<Self> {
         let d = cfg.hidden_size;
         let [tok, pos, enc, fln] = TEXT_KEYS;
+        let t = w.pp(PREFIX);
         Ok(TextTower {
             cfg: cfg.clone(),
-            token_embedding: w.host(&format!("{PREFIX}.{tok}"), &[cfg.vocab_size, d])?,
-            position_embedding: w.tensor(&format!("{PREFIX}.{pos}"), [cfg.max_position_embeddings, d])?,
-            encoder: Encoder::load(w, &format!("{PREFIX}.{enc}"), dims(cfg))?,
-            final_layer_norm: LayerNorm::load(w, &format!("{PREFIX}.{fln}"), d, cfg.layer_norm_eps)?,
-            projection: Linear::load(w, PROJECTION_KEY.trim_end_matches(".weight"), d, projection_dim, false)?,
-            device: w.device().clone(),
+            token_embedding: t.host(tok, &[cfg.vocab_size, d])?,
+            position_embedding: t.tensor(pos, [cfg.max_position_embeddings, d])?,
+            encoder: Encoder::load(&t.pp(enc), dims(cfg))?,
+            final_layer_norm: LayerNorm::load(&t.pp(fln), d, cfg.layer_norm_eps)?,
+            projection: Linear::load(&w.pp(PROJECTION_KEY.trim_end_matches(".weight")), d, projection_dim, false)?,
+            device: t.device().clone(),
         })
     }
 
-    /// Names and shapes of every tensor (for random checkpoints).
-    pub fn shapes(cfg: &Owlv2TextConfig, projection_dim: usize) -> Vec<(String, Vec<usize>)> {
+    /// Lists its tensors in `s` (for random checkpoints).
+    pub fn shapes(s: &ShapeList, cfg: &Owlv2TextConfig, projection_dim: usize) {
         let d = cfg.hidden_size;
-        let mut v = vec![
-            (format!("{PREFIX}.embeddings.token_embedding.weight"), vec![cfg.vocab_size, d]),
-            (format!("{PREFIX}.embeddings.position_embedding.weight"), vec![cfg.max_position_embeddings, d]),
-            (format!("{PREFIX}.final_layer_norm.weight"), vec![d]),
-            (format!("{PREFIX}.final_layer_norm.bias"), vec![d]),
-            (PROJECTION_KEY.to_string(), vec![projection_dim, d]),
-        ];
-        v.extend(Encoder::shapes(&format!("{PREFIX}.encoder"), dims(cfg)));
-        v
+        let t = s.pp(PREFIX);
+        t.add("embeddings.token_embedding.weight", [cfg.vocab_size, d]);
+        t.add("embeddings.position_embedding.weight", [cfg.max_position_embeddings, d]);
+        t.norm("final_layer_norm", d);
+        s.add(PROJECTION_KEY, [projection_dim, d]);
+        Encoder::shapes(&s.pp(PREFIX).pp("encoder"), dims(cfg));
     }
 
     /// Checks ids and shapes against the config (see [`check_input`]).

@@ -11,7 +11,7 @@ use burn::tensor::Tensor;
 
 use super::config::Owlv2VisionConfig;
 use super::encoder::{Encoder, EncoderDims};
-use crate::checkpoint::Weights;
+use crate::checkpoint::{ShapeList, Weights};
 use crate::error::Result;
 use crate::nn::{Activation, LayerNorm, Linear};
 
@@ -57,40 +57,38 @@ pub struct VisionTower {
 
 impl VisionTower {
     /// Loads `owlv2.vision_model.*`.
-    pub fn load(w: &mut Weights, cfg: &Owlv2VisionConfig) -> Result<Self> {
+    pub fn load(w: &Weights, cfg: &Owlv2VisionConfig) -> Result<Self> {
         let (d, c, p, n) = (cfg.hidden_size, cfg.num_channels, cfg.patch_size, cfg.num_patches());
         let [cls, patch, pos, pre, enc, post] = VISION_KEYS;
         let device = w.device().clone();
-        let conv = w.host(&format!("{PREFIX}.{patch}"), &[d, c, p, p])?;
+        let w = w.pp(PREFIX);
+        let conv = w.host(patch, &[d, c, p, p])?;
         let patch_embed = Linear::from_pytorch(conv, None, c * p * p, d, &device);
-        let class_embedding = w.tensor_as(&format!("{PREFIX}.{cls}"), &[d], [1, 1, d])?;
-        let position_embedding = w.tensor_as(&format!("{PREFIX}.{pos}"), &[n + 1, d], [1, n + 1, d])?;
-        let pre_key = if w.file().contains(&format!("{PREFIX}.pre_layrnorm.weight")) { "pre_layrnorm" } else { pre };
+        let class_embedding = w.tensor_as(cls, &[d], [1, 1, d])?;
+        let position_embedding = w.tensor_as(pos, &[n + 1, d], [1, n + 1, d])?;
+        let pre_key = if w.contains("pre_layrnorm.weight") { "pre_layrnorm" } else { pre };
         Ok(VisionTower {
             cfg: cfg.clone(),
             patch_embed,
             class_embedding,
             position_embedding,
-            pre_layernorm: LayerNorm::load(w, &format!("{PREFIX}.{pre_key}"), d, cfg.layer_norm_eps)?,
-            encoder: Encoder::load(w, &format!("{PREFIX}.{enc}"), dims(cfg))?,
-            post_layernorm: LayerNorm::load(w, &format!("{PREFIX}.{post}"), d, cfg.layer_norm_eps)?,
+            pre_layernorm: LayerNorm::load(&w.pp(pre_key), d, cfg.layer_norm_eps)?,
+            encoder: Encoder::load(&w.pp(enc), dims(cfg))?,
+            post_layernorm: LayerNorm::load(&w.pp(post), d, cfg.layer_norm_eps)?,
         })
     }
 
-    /// Names and shapes of every tensor (for random checkpoints).
-    pub fn shapes(cfg: &Owlv2VisionConfig) -> Vec<(String, Vec<usize>)> {
+    /// Lists its tensors in `s` (for random checkpoints).
+    pub fn shapes(s: &ShapeList, cfg: &Owlv2VisionConfig) {
         let (d, c, p, n) = (cfg.hidden_size, cfg.num_channels, cfg.patch_size, cfg.num_patches());
-        let mut v = vec![
-            (format!("{PREFIX}.embeddings.class_embedding"), vec![d]),
-            (format!("{PREFIX}.embeddings.patch_embedding.weight"), vec![d, c, p, p]),
-            (format!("{PREFIX}.embeddings.position_embedding.weight"), vec![n + 1, d]),
-        ];
+        let s = s.pp(PREFIX);
+        s.add("embeddings.class_embedding", [d]);
+        s.add("embeddings.patch_embedding.weight", [d, c, p, p]);
+        s.add("embeddings.position_embedding.weight", [n + 1, d]);
         for ln in ["pre_layernorm", "post_layernorm"] {
-            v.push((format!("{PREFIX}.{ln}.weight"), vec![d]));
-            v.push((format!("{PREFIX}.{ln}.bias"), vec![d]));
+            s.norm(ln, d);
         }
-        v.extend(Encoder::shapes(&format!("{PREFIX}.encoder"), dims(cfg)));
-        v
+        Encoder::shapes(&s.pp("encoder"), dims(cfg));
     }
 
     /// `last_hidden_state` `[B, 1 + N, D]` of `pixel_values` `[B, C, S, S]` (S = `image_size`, checked by the caller).

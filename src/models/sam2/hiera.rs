@@ -23,13 +23,13 @@ use burn::tensor::ops::ConvOptions;
 use burn::tensor::{Device, Tensor};
 use rayon::prelude::*;
 
-use crate::checkpoint::{Weights, to_device};
+use crate::checkpoint::{ShapeList, Weights, to_device};
 use crate::error::{Error, Result};
 use crate::nn::attention::{Operand, multi_head};
 use crate::nn::{Activation, LayerNorm, Linear, cpu};
 
 use super::config::HieraConfig;
-use super::two_way::{FeedForward, linear_shapes, norm_shapes};
+use super::two_way::FeedForward;
 
 /// `torch.nn.functional.interpolate(mode="bicubic", align_corners=False)` without
 /// antialias, on `[channels, in_h, in_w]` host data, as ATen's CPU kernel computes
@@ -208,22 +208,22 @@ struct Block {
 }
 
 impl Block {
-    fn load(w: &mut Weights, prefix: &str, cfg: &HieraConfig, stage: usize, block: usize, index: usize) -> Result<Self> {
+    fn load(w: &Weights, cfg: &HieraConfig, stage: usize, block: usize, index: usize) -> Result<Self> {
         let (dim, dim_out, heads, window_size, query_stride) = cfg.block_layout(stage, block, index);
         let eps = cfg.layer_norm_eps;
         let act = Activation::from_name(&cfg.hidden_act).expect("validated");
         Ok(Block {
-            layer_norm1: LayerNorm::load(w, &format!("{prefix}.layer_norm1"), dim, eps)?,
+            layer_norm1: LayerNorm::load(&w.pp("layer_norm1"), dim, eps)?,
             attn: MultiScaleAttention {
-                qkv: Linear::load(w, &format!("{prefix}.attn.qkv"), dim, 3 * dim_out, true)?,
-                proj: Linear::load(w, &format!("{prefix}.attn.proj"), dim_out, dim_out, true)?,
+                qkv: Linear::load(&w.pp("attn.qkv"), dim, 3 * dim_out, true)?,
+                proj: Linear::load(&w.pp("attn.proj"), dim_out, dim_out, true)?,
                 heads,
                 dim_out,
                 query_stride,
             },
-            layer_norm2: LayerNorm::load(w, &format!("{prefix}.layer_norm2"), dim_out, eps)?,
-            mlp: FeedForward::load(w, &format!("{prefix}.mlp"), dim_out, cfg.mlp_hidden(dim_out), dim_out, 2, act, false)?,
-            proj: if dim != dim_out { Some(Linear::load(w, &format!("{prefix}.proj"), dim, dim_out, true)?) } else { None },
+            layer_norm2: LayerNorm::load(&w.pp("layer_norm2"), dim_out, eps)?,
+            mlp: FeedForward::load(&w.pp("mlp"), dim_out, cfg.mlp_hidden(dim_out), dim_out, 2, act, false)?,
+            proj: if dim != dim_out { Some(Linear::load(&w.pp("proj"), dim, dim_out, true)?) } else { None },
             window_size,
             query_stride,
             index,
@@ -292,21 +292,21 @@ pub struct Hiera {
 }
 
 impl Hiera {
-    /// Loads `{prefix}.patch_embed`, `{prefix}.pos_embed*`, `{prefix}.blocks.{i}`.
-    pub fn load(w: &mut Weights, prefix: &str, cfg: &HieraConfig) -> Result<Self> {
+    /// Loads `patch_embed`, `pos_embed*` and `blocks.{i}` of the scope `w` is in.
+    pub fn load(w: &Weights, cfg: &HieraConfig) -> Result<Self> {
         let c0 = cfg.hidden_size;
         let (kh, kw) = cfg.patch_kernel_size.hw();
         let [bh, bw] = cfg.window_positional_embedding_background_size;
         let w0 = cfg.window_size_per_stage[0];
-        let patch_weight = w.tensor(&format!("{prefix}.patch_embed.projection.weight"), [c0, cfg.num_channels, kh, kw])?;
-        let patch_bias = w.tensor(&format!("{prefix}.patch_embed.projection.bias"), [c0])?;
-        let pos_embed = w.host(&format!("{prefix}.pos_embed"), &[1, c0, bh, bw])?;
-        let pos_embed_window = w.host(&format!("{prefix}.pos_embed_window"), &[1, c0, w0, w0])?;
+        let patch_weight = w.tensor("patch_embed.projection.weight", [c0, cfg.num_channels, kh, kw])?;
+        let patch_bias = w.tensor("patch_embed.projection.bias", [c0])?;
+        let pos_embed = w.host("pos_embed", &[1, c0, bh, bw])?;
+        let pos_embed_window = w.host("pos_embed_window", &[1, c0, w0, w0])?;
         let blocks = cfg
             .block_positions()
             .into_iter()
             .enumerate()
-            .map(|(i, (s, b))| Block::load(w, &format!("{prefix}.blocks.{i}"), cfg, s, b, i))
+            .map(|(i, (s, b))| Block::load(&w.pp("blocks").pp(i), cfg, s, b, i))
             .collect::<Result<Vec<_>>>()?;
         let stage_ends = cfg.blocks_per_stage.iter().scan(0usize, |acc, &n| {
             *acc += n;
@@ -325,31 +325,28 @@ impl Hiera {
         })
     }
 
-    /// Tensor names and shapes, for random checkpoints.
-    pub fn shapes(prefix: &str, cfg: &HieraConfig) -> Vec<(String, Vec<usize>)> {
+    /// Lists its tensors in `s` (for random checkpoints).
+    pub fn shapes(s: &ShapeList, cfg: &HieraConfig) {
         let c0 = cfg.hidden_size;
         let (kh, kw) = cfg.patch_kernel_size.hw();
         let [bh, bw] = cfg.window_positional_embedding_background_size;
         let w0 = cfg.window_size_per_stage[0];
-        let mut v = vec![
-            (format!("{prefix}.patch_embed.projection.weight"), vec![c0, cfg.num_channels, kh, kw]),
-            (format!("{prefix}.patch_embed.projection.bias"), vec![c0]),
-            (format!("{prefix}.pos_embed"), vec![1, c0, bh, bw]),
-            (format!("{prefix}.pos_embed_window"), vec![1, c0, w0, w0]),
-        ];
-        for (i, (s, b)) in cfg.block_positions().into_iter().enumerate() {
-            let p = format!("{prefix}.blocks.{i}");
-            let (dim, dim_out, _, _, _) = cfg.block_layout(s, b, i);
-            v.extend(norm_shapes(&format!("{p}.layer_norm1"), dim));
-            v.extend(norm_shapes(&format!("{p}.layer_norm2"), dim_out));
-            v.extend(linear_shapes(&format!("{p}.attn.qkv"), dim, 3 * dim_out));
-            v.extend(linear_shapes(&format!("{p}.attn.proj"), dim_out, dim_out));
-            v.extend(FeedForward::shapes(&format!("{p}.mlp"), dim_out, cfg.mlp_hidden(dim_out), dim_out, 2));
+        s.add("patch_embed.projection.weight", [c0, cfg.num_channels, kh, kw]);
+        s.add("patch_embed.projection.bias", [c0]);
+        s.add("pos_embed", [1, c0, bh, bw]);
+        s.add("pos_embed_window", [1, c0, w0, w0]);
+        for (i, (stage, b)) in cfg.block_positions().into_iter().enumerate() {
+            let p = s.pp("blocks").pp(i);
+            let (dim, dim_out, _, _, _) = cfg.block_layout(stage, b, i);
+            p.norm("layer_norm1", dim);
+            p.norm("layer_norm2", dim_out);
+            p.linear("attn.qkv", dim, 3 * dim_out);
+            p.linear("attn.proj", dim_out, dim_out);
+            FeedForward::shapes(&p.pp("mlp"), dim_out, cfg.mlp_hidden(dim_out), dim_out, 2);
             if dim != dim_out {
-                v.extend(linear_shapes(&format!("{p}.proj"), dim, dim_out));
+                p.linear("proj", dim, dim_out);
             }
         }
-        v
     }
 
     /// `_get_pos_embed`: the background grid resized (bicubic) to `h x w` plus the

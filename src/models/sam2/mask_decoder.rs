@@ -20,12 +20,12 @@
 
 use burn::tensor::{Device, Tensor};
 
-use crate::checkpoint::{Weights, to_device};
+use crate::checkpoint::{ShapeList, Weights, to_device};
 use crate::error::Result;
 use crate::nn::{Activation, LayerNorm, Linear, half};
 
 use super::config::MaskDecoderConfig;
-use super::two_way::{FeedForward, TwoWayTransformer, norm_shapes};
+use super::two_way::{FeedForward, TwoWayTransformer};
 
 /// `ConvTranspose2d(kernel_size=2, stride=2)` on channels-last maps: every input
 /// pixel becomes a 2x2 output block, so it is one matmul `[C_in] -> [C_out, 2, 2]`.
@@ -36,10 +36,10 @@ struct UpConv2x2 {
 }
 
 impl UpConv2x2 {
-    fn load(w: &mut Weights, prefix: &str, c_in: usize, c_out: usize) -> Result<Self> {
+    fn load(w: &Weights, c_in: usize, c_out: usize) -> Result<Self> {
         // PyTorch's transposed-conv weight is [C_in, C_out, 2, 2]: already `[in, out * 4]`.
-        let weight = w.host(&format!("{prefix}.weight"), &[c_in, c_out, 2, 2])?;
-        let bias = w.host(&format!("{prefix}.bias"), &[c_out])?;
+        let weight = w.host("weight", &[c_in, c_out, 2, 2])?;
+        let bias = w.host("bias", &[c_out])?;
         let bias: Vec<f32> = bias.iter().flat_map(|&b| [b; 4]).collect();
         let linear = Linear::from_in_out(weight, Some(bias), c_in, c_out * 4, w.device());
         Ok(UpConv2x2 { linear, c_out })
@@ -97,32 +97,32 @@ impl MaskDecoder {
         self.config.num_multimask_outputs + 1
     }
 
-    /// Loads `{prefix}.*`.
-    pub fn load(w: &mut Weights, prefix: &str, cfg: &MaskDecoderConfig) -> Result<Self> {
+    /// Loads the scope `w` is in (`mask_decoder`).
+    pub fn load(w: &Weights, cfg: &MaskDecoderConfig) -> Result<Self> {
         let c = cfg.hidden_size;
         let m = cfg.num_multimask_outputs + 1;
         let device: Device = w.device().clone();
-        let mut tokens = w.host(&format!("{prefix}.obj_score_token.weight"), &[1, c])?;
-        tokens.extend(w.host(&format!("{prefix}.iou_token.weight"), &[1, c])?);
-        tokens.extend(w.host(&format!("{prefix}.mask_tokens.weight"), &[m, c])?);
-        let conv1x1 = |w: &mut Weights, name: &str, out: usize| -> Result<Linear> {
-            let weight = w.host(&format!("{prefix}.{name}.weight"), &[out, c, 1, 1])?;
-            let bias = w.host(&format!("{prefix}.{name}.bias"), &[out])?;
+        let mut tokens = w.host("obj_score_token.weight", &[1, c])?;
+        tokens.extend(w.host("iou_token.weight", &[1, c])?);
+        tokens.extend(w.host("mask_tokens.weight", &[m, c])?);
+        let conv1x1 = |w: &Weights, name: &str, out: usize| -> Result<Linear> {
+            let w = w.pp(name);
+            let weight = w.host("weight", &[out, c, 1, 1])?;
+            let bias = w.host("bias", &[out])?;
             Ok(Linear::from_pytorch(weight, Some(bias), c, out, w.device()))
         };
         Ok(MaskDecoder {
             config: cfg.clone(),
             output_tokens: to_device(tokens, [2 + m, c], &device),
-            transformer: TwoWayTransformer::load(w, &format!("{prefix}.transformer"), cfg)?,
-            upscale_conv1: UpConv2x2::load(w, &format!("{prefix}.upscale_conv1"), c, c / 4)?,
-            upscale_layer_norm: LayerNorm::load(w, &format!("{prefix}.upscale_layer_norm"), c / 4, 1e-6)?,
-            upscale_conv2: UpConv2x2::load(w, &format!("{prefix}.upscale_conv2"), c / 4, c / 8)?,
+            transformer: TwoWayTransformer::load(&w.pp("transformer"), cfg)?,
+            upscale_conv1: UpConv2x2::load(&w.pp("upscale_conv1"), c, c / 4)?,
+            upscale_layer_norm: LayerNorm::load(&w.pp("upscale_layer_norm"), c / 4, 1e-6)?,
+            upscale_conv2: UpConv2x2::load(&w.pp("upscale_conv2"), c / 4, c / 8)?,
             hypernetworks: (0..m)
-                .map(|i| FeedForward::load(w, &format!("{prefix}.output_hypernetworks_mlps.{i}"), c, c, c / 8, 3, Activation::Relu, false))
+                .map(|i| FeedForward::load(&w.pp("output_hypernetworks_mlps").pp(i), c, c, c / 8, 3, Activation::Relu, false))
                 .collect::<Result<Vec<_>>>()?,
             iou_head: FeedForward::load(
-                w,
-                &format!("{prefix}.iou_prediction_head"),
+                &w.pp("iou_prediction_head"),
                 c,
                 cfg.iou_head_hidden_dim,
                 m,
@@ -130,37 +130,34 @@ impl MaskDecoder {
                 Activation::Relu,
                 true,
             )?,
-            obj_score_head: FeedForward::load(w, &format!("{prefix}.pred_obj_score_head"), c, c, 1, 3, Activation::Relu, false)?,
+            obj_score_head: FeedForward::load(&w.pp("pred_obj_score_head"), c, c, 1, 3, Activation::Relu, false)?,
             conv_s0: conv1x1(w, "conv_s0", c / 8)?,
             conv_s1: conv1x1(w, "conv_s1", c / 4)?,
         })
     }
 
-    /// Tensor names and shapes, for random checkpoints.
-    pub fn shapes(prefix: &str, cfg: &MaskDecoderConfig) -> Vec<(String, Vec<usize>)> {
+    /// Lists its tensors in `s` (for random checkpoints).
+    pub fn shapes(s: &ShapeList, cfg: &MaskDecoderConfig) {
         let c = cfg.hidden_size;
         let m = cfg.num_multimask_outputs + 1;
-        let mut v = vec![
-            (format!("{prefix}.obj_score_token.weight"), vec![1, c]),
-            (format!("{prefix}.iou_token.weight"), vec![1, c]),
-            (format!("{prefix}.mask_tokens.weight"), vec![m, c]),
-            (format!("{prefix}.upscale_conv1.weight"), vec![c, c / 4, 2, 2]),
-            (format!("{prefix}.upscale_conv1.bias"), vec![c / 4]),
-            (format!("{prefix}.upscale_conv2.weight"), vec![c / 4, c / 8, 2, 2]),
-            (format!("{prefix}.upscale_conv2.bias"), vec![c / 8]),
-            (format!("{prefix}.conv_s0.weight"), vec![c / 8, c, 1, 1]),
-            (format!("{prefix}.conv_s0.bias"), vec![c / 8]),
-            (format!("{prefix}.conv_s1.weight"), vec![c / 4, c, 1, 1]),
-            (format!("{prefix}.conv_s1.bias"), vec![c / 4]),
-        ];
-        v.extend(norm_shapes(&format!("{prefix}.upscale_layer_norm"), c / 4));
-        v.extend(TwoWayTransformer::shapes(&format!("{prefix}.transformer"), cfg));
+        s.add("obj_score_token.weight", [1, c]);
+        s.add("iou_token.weight", [1, c]);
+        s.add("mask_tokens.weight", [m, c]);
+        s.add("upscale_conv1.weight", [c, c / 4, 2, 2]);
+        s.add("upscale_conv1.bias", [c / 4]);
+        s.add("upscale_conv2.weight", [c / 4, c / 8, 2, 2]);
+        s.add("upscale_conv2.bias", [c / 8]);
+        s.add("conv_s0.weight", [c / 8, c, 1, 1]);
+        s.add("conv_s0.bias", [c / 8]);
+        s.add("conv_s1.weight", [c / 4, c, 1, 1]);
+        s.add("conv_s1.bias", [c / 4]);
+        s.norm("upscale_layer_norm", c / 4);
+        TwoWayTransformer::shapes(&s.pp("transformer"), cfg);
         for i in 0..m {
-            v.extend(FeedForward::shapes(&format!("{prefix}.output_hypernetworks_mlps.{i}"), c, c, c / 8, 3));
+            FeedForward::shapes(&s.pp("output_hypernetworks_mlps").pp(i), c, c, c / 8, 3);
         }
-        v.extend(FeedForward::shapes(&format!("{prefix}.iou_prediction_head"), c, cfg.iou_head_hidden_dim, m, cfg.iou_head_depth));
-        v.extend(FeedForward::shapes(&format!("{prefix}.pred_obj_score_head"), c, c, 1, 3));
-        v
+        FeedForward::shapes(&s.pp("iou_prediction_head"), c, cfg.iou_head_hidden_dim, m, cfg.iou_head_depth);
+        FeedForward::shapes(&s.pp("pred_obj_score_head"), c, c, 1, 3);
     }
 
     /// One image's `[B, H, W, C]` map repeated for each of its `n` prompts

@@ -34,7 +34,7 @@ use std::path::Path;
 
 use burn::tensor::{Device, Tensor};
 
-use crate::checkpoint::{Checkpoint, TensorFile, Weights, to_device};
+use crate::checkpoint::{Checkpoint, ShapeList, TensorFile, Weights, to_device};
 use crate::error::{Error, Result};
 
 pub use config::Sam2Config;
@@ -116,18 +116,18 @@ impl Sam2Model {
 
     /// Loads from weights with hub key names (dropping the video-model tensors
     /// transformers ignores); the caller checks that every tensor was used ([`Weights::build`] does).
-    pub fn load(w: &mut Weights, config: Sam2Config) -> Result<Self> {
+    pub fn load(w: &Weights, config: Sam2Config) -> Result<Self> {
         let device = w.device().clone();
         let c = config.vision_config.fpn_hidden_size;
-        let hiera = Hiera::load(w, "vision_encoder.backbone", &config.vision_config.backbone_config)?;
-        let neck = Neck::load(w, "vision_encoder.neck", &config.vision_config)?;
-        let prompt_encoder = PromptEncoder::load(w, "prompt_encoder", &config.prompt_encoder_config)?;
-        let mask_decoder = MaskDecoder::load(w, "mask_decoder", &config.mask_decoder_config)?;
+        let hiera = Hiera::load(&w.pp("vision_encoder.backbone"), &config.vision_config.backbone_config)?;
+        let neck = Neck::load(&w.pp("vision_encoder.neck"), &config.vision_config)?;
+        let prompt_encoder = PromptEncoder::load(&w.pp("prompt_encoder"), &config.prompt_encoder_config)?;
+        let mask_decoder = MaskDecoder::load(&w.pp("mask_decoder"), &config.mask_decoder_config)?;
         let shared = RandomFourier::load(w, "shared_image_embedding.positional_embedding", c)?;
         let no_memory_embedding = w.tensor_as("no_memory_embedding", &[1, 1, c], [c])?;
-        for key in w.file().remaining() {
+        for key in w.remaining() {
             if ignored_on_load(&key) {
-                let shape = w.file().shape_of(&key).map(<[usize]>::to_vec).unwrap_or_default();
+                let shape = w.shape_of(&key).unwrap_or_default();
                 w.host(&key, &shape)?;
             }
         }
@@ -271,13 +271,14 @@ pub fn check_pixel_values(config: &Sam2Config, dims: &[usize]) -> std::result::R
 /// Names and shapes of every tensor a checkpoint of `cfg` holds (hub names).
 pub fn checkpoint_shapes(cfg: &Sam2Config) -> Vec<(String, Vec<usize>)> {
     let c = cfg.vision_config.fpn_hidden_size;
-    let mut v = Hiera::shapes("vision_encoder.backbone", &cfg.vision_config.backbone_config);
-    v.extend(Neck::shapes("vision_encoder.neck", &cfg.vision_config));
-    v.extend(PromptEncoder::shapes("prompt_encoder", &cfg.prompt_encoder_config));
-    v.extend(MaskDecoder::shapes("mask_decoder", &cfg.mask_decoder_config));
-    v.push(("shared_image_embedding.positional_embedding".into(), vec![2, c / 2]));
-    v.push(("no_memory_embedding".into(), vec![1, 1, c]));
-    v
+    let s = ShapeList::default();
+    Hiera::shapes(&s.pp("vision_encoder.backbone"), &cfg.vision_config.backbone_config);
+    Neck::shapes(&s.pp("vision_encoder.neck"), &cfg.vision_config);
+    PromptEncoder::shapes(&s.pp("prompt_encoder"), &cfg.prompt_encoder_config);
+    MaskDecoder::shapes(&s.pp("mask_decoder"), &cfg.mask_decoder_config);
+    s.add("shared_image_embedding.positional_embedding", [2, c / 2]);
+    s.add("no_memory_embedding", [1, 1, c]);
+    s.into_vec()
 }
 
 /// A checkpoint of seeded random weights with the hub's names and shapes.

@@ -13,7 +13,7 @@ use burn::tensor::Tensor;
 use burn::tensor::module::conv2d;
 use burn::tensor::ops::ConvOptions;
 
-use crate::checkpoint::Weights;
+use crate::checkpoint::{ShapeList, Weights};
 use crate::error::{Error, Result};
 use crate::nn::Linear;
 
@@ -54,8 +54,8 @@ pub struct Neck {
 }
 
 impl Neck {
-    /// Loads `{prefix}.convs.{j}`.
-    pub fn load(w: &mut Weights, prefix: &str, cfg: &VisionConfig) -> Result<Self> {
+    /// Loads `convs.{j}` of the scope `w` is in.
+    pub fn load(w: &Weights, cfg: &VisionConfig) -> Result<Self> {
         let k = cfg.fpn_kernel_size;
         let f = cfg.fpn_hidden_size;
         let convs = cfg
@@ -63,15 +63,15 @@ impl Neck {
             .iter()
             .enumerate()
             .map(|(j, &c)| {
-                let p = format!("{prefix}.convs.{j}");
+                let w = w.pp("convs").pp(j);
                 if k == 1 && cfg.fpn_stride == 1 && cfg.fpn_padding == 0 {
-                    let weight = w.host(&format!("{p}.weight"), &[f, c, 1, 1])?;
-                    let bias = w.host(&format!("{p}.bias"), &[f])?;
+                    let weight = w.host("weight", &[f, c, 1, 1])?;
+                    let bias = w.host("bias", &[f])?;
                     Ok(Lateral::Pointwise(Linear::from_pytorch(weight, Some(bias), c, f, w.device())))
                 } else {
                     Ok(Lateral::Conv {
-                        weight: w.tensor(&format!("{p}.weight"), [f, c, k, k])?,
-                        bias: w.tensor(&format!("{p}.bias"), [f])?,
+                        weight: w.tensor("weight", [f, c, k, k])?,
+                        bias: w.tensor("bias", [f])?,
                         stride: cfg.fpn_stride,
                         padding: cfg.fpn_padding,
                     })
@@ -81,17 +81,15 @@ impl Neck {
         Ok(Neck { convs, top_down: cfg.fpn_top_down_levels.clone(), hidden: f })
     }
 
-    /// Tensor names and shapes, for random checkpoints.
-    pub fn shapes(prefix: &str, cfg: &VisionConfig) -> Vec<(String, Vec<usize>)> {
+    /// Lists its tensors in `s` (for random checkpoints).
+    pub fn shapes(s: &ShapeList, cfg: &VisionConfig) {
         let k = cfg.fpn_kernel_size;
         let f = cfg.fpn_hidden_size;
-        cfg.backbone_channel_list
-            .iter()
-            .enumerate()
-            .flat_map(|(j, &c)| {
-                [(format!("{prefix}.convs.{j}.weight"), vec![f, c, k, k]), (format!("{prefix}.convs.{j}.bias"), vec![f])]
-            })
-            .collect()
+        for (j, &c) in cfg.backbone_channel_list.iter().enumerate() {
+            let p = s.pp("convs").pp(j);
+            p.add("weight", [f, c, k, k]);
+            p.add("bias", [f]);
+        }
     }
 
     /// Trunk stages (`[B, H, W, C]`, highest resolution first) -> FPN levels

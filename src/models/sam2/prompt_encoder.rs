@@ -18,7 +18,7 @@
 //! and `shared_image_embedding.positional_embedding` `[2, C/2]` at the top level
 //! for the image-wide grid.
 
-use crate::checkpoint::Weights;
+use crate::checkpoint::{ShapeList, Weights};
 use crate::error::{Error, Result};
 
 use super::config::PromptEncoderConfig;
@@ -32,8 +32,8 @@ pub struct RandomFourier {
 }
 
 impl RandomFourier {
-    /// Loads `{key}` `[2, C/2]`.
-    pub fn load(w: &mut Weights, key: &str, hidden: usize) -> Result<Self> {
+    /// Loads `key` `[2, C/2]` (inside the scope `w` is in).
+    pub fn load(w: &Weights, key: &str, hidden: usize) -> Result<Self> {
         Ok(RandomFourier { matrix: w.host(key, &[2, hidden / 2])?, half: hidden / 2 })
     }
 
@@ -74,7 +74,7 @@ impl RandomFourier {
 }
 
 /// Mask-prompt embedding tensors (`Sam2MaskEmbedding`): `(name, shape)` under `prompt_encoder.mask_embed`.
-fn mask_embed_shapes(cfg: &PromptEncoderConfig) -> Vec<(String, Vec<usize>)> {
+fn mask_embed_shapes(cfg: &PromptEncoderConfig) -> [(&'static str, Vec<usize>); 10] {
     let m = cfg.mask_input_channels;
     let q = m / 4;
     let c = cfg.hidden_size;
@@ -90,9 +90,6 @@ fn mask_embed_shapes(cfg: &PromptEncoderConfig) -> Vec<(String, Vec<usize>)> {
         ("layer_norm2.weight", vec![4 * q]),
         ("layer_norm2.bias", vec![4 * q]),
     ]
-    .into_iter()
-    .map(|(n, s)| (n.to_string(), s))
-    .collect()
 }
 
 /// `Sam2PromptEncoder` for boxes (no point or mask prompts).
@@ -108,32 +105,32 @@ pub struct PromptEncoder {
 }
 
 impl PromptEncoder {
-    /// Loads `{prefix}.*` (the mask embedding is read and dropped: box prompts never use it).
-    pub fn load(w: &mut Weights, prefix: &str, cfg: &PromptEncoderConfig) -> Result<Self> {
+    /// Loads the scope `w` is in (the mask embedding is read and dropped: box prompts never use it).
+    pub fn load(w: &Weights, cfg: &PromptEncoderConfig) -> Result<Self> {
         let c = cfg.hidden_size;
         for (name, shape) in mask_embed_shapes(cfg) {
-            w.host(&format!("{prefix}.mask_embed.{name}"), &shape)?;
+            w.pp("mask_embed").host(name, &shape)?;
         }
         Ok(PromptEncoder {
-            shared_embedding: RandomFourier::load(w, &format!("{prefix}.shared_embedding.positional_embedding"), c)?,
-            point_embed: w.host(&format!("{prefix}.point_embed.weight"), &[cfg.num_point_embeddings, c])?,
-            not_a_point: w.host(&format!("{prefix}.not_a_point_embed.weight"), &[1, c])?,
-            no_mask: w.host(&format!("{prefix}.no_mask_embed.weight"), &[1, c])?,
+            shared_embedding: RandomFourier::load(w, "shared_embedding.positional_embedding", c)?,
+            point_embed: w.host("point_embed.weight", &[cfg.num_point_embeddings, c])?,
+            not_a_point: w.host("not_a_point_embed.weight", &[1, c])?,
+            no_mask: w.host("no_mask_embed.weight", &[1, c])?,
             input_size: cfg.image_size.hw().0 as f32,
             hidden: c,
         })
     }
 
-    /// Tensor names and shapes, for random checkpoints.
-    pub fn shapes(prefix: &str, cfg: &PromptEncoderConfig) -> Vec<(String, Vec<usize>)> {
+    /// Lists its tensors in `s` (for random checkpoints).
+    pub fn shapes(s: &ShapeList, cfg: &PromptEncoderConfig) {
         let c = cfg.hidden_size;
-        let mut v: Vec<(String, Vec<usize>)> =
-            mask_embed_shapes(cfg).into_iter().map(|(n, s)| (format!("{prefix}.mask_embed.{n}"), s)).collect();
-        v.push((format!("{prefix}.shared_embedding.positional_embedding"), vec![2, c / 2]));
-        v.push((format!("{prefix}.point_embed.weight"), vec![cfg.num_point_embeddings, c]));
-        v.push((format!("{prefix}.not_a_point_embed.weight"), vec![1, c]));
-        v.push((format!("{prefix}.no_mask_embed.weight"), vec![1, c]));
-        v
+        for (name, shape) in mask_embed_shapes(cfg) {
+            s.pp("mask_embed").add(name, shape);
+        }
+        s.add("shared_embedding.positional_embedding", [2, c / 2]);
+        s.add("point_embed.weight", [cfg.num_point_embeddings, c]);
+        s.add("not_a_point_embed.weight", [1, c]);
+        s.add("no_mask_embed.weight", [1, c]);
     }
 
     /// `no_mask_embed`, the dense embedding added to every image-embedding cell, `[C]`.

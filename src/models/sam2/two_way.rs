@@ -14,7 +14,7 @@
 use burn::tensor::Tensor;
 use burn::tensor::activation;
 
-use crate::checkpoint::Weights;
+use crate::checkpoint::{ShapeList, Weights};
 use crate::error::Result;
 use crate::nn::attention::{Operand, multi_head};
 use crate::nn::{Activation, LayerNorm, Linear};
@@ -33,11 +33,10 @@ pub struct FeedForward {
 }
 
 impl FeedForward {
-    /// Loads `{prefix}.proj_in`, `{prefix}.layers.{i}`, `{prefix}.proj_out`.
+    /// Loads `proj_in`, `layers.{i}` and `proj_out` of the scope `w` is in.
     #[allow(clippy::too_many_arguments)]
     pub fn load(
-        w: &mut Weights,
-        prefix: &str,
+        w: &Weights,
         d_in: usize,
         hidden: usize,
         d_out: usize,
@@ -45,22 +44,21 @@ impl FeedForward {
         act: Activation,
         sigmoid_output: bool,
     ) -> Result<Self> {
-        let proj_in = Linear::load(w, &format!("{prefix}.proj_in"), d_in, hidden, true)?;
+        let proj_in = Linear::load(&w.pp("proj_in"), d_in, hidden, true)?;
         let layers = (0..num_layers.saturating_sub(2))
-            .map(|i| Linear::load(w, &format!("{prefix}.layers.{i}"), hidden, hidden, true))
+            .map(|i| Linear::load(&w.pp("layers").pp(i), hidden, hidden, true))
             .collect::<Result<Vec<_>>>()?;
-        let proj_out = Linear::load(w, &format!("{prefix}.proj_out"), hidden, d_out, true)?;
+        let proj_out = Linear::load(&w.pp("proj_out"), hidden, d_out, true)?;
         Ok(FeedForward { proj_in, layers, proj_out, act, sigmoid_output })
     }
 
-    /// Tensor names and shapes, for random checkpoints.
-    pub fn shapes(prefix: &str, d_in: usize, hidden: usize, d_out: usize, num_layers: usize) -> Vec<(String, Vec<usize>)> {
-        let mut v = linear_shapes(&format!("{prefix}.proj_in"), d_in, hidden);
+    /// Lists its tensors in `s` (for random checkpoints).
+    pub fn shapes(s: &ShapeList, d_in: usize, hidden: usize, d_out: usize, num_layers: usize) {
+        s.linear("proj_in", d_in, hidden);
         for i in 0..num_layers.saturating_sub(2) {
-            v.extend(linear_shapes(&format!("{prefix}.layers.{i}"), hidden, hidden));
+            s.pp("layers").linear(i, hidden, hidden);
         }
-        v.extend(linear_shapes(&format!("{prefix}.proj_out"), hidden, d_out));
-        v
+        s.linear("proj_out", hidden, d_out);
     }
 
     /// `[..., d_in] -> [..., d_out]`.
@@ -85,16 +83,6 @@ impl FeedForward {
     }
 }
 
-/// `{prefix}.weight` `[d_out, d_in]` and `{prefix}.bias` `[d_out]`.
-pub fn linear_shapes(prefix: &str, d_in: usize, d_out: usize) -> Vec<(String, Vec<usize>)> {
-    vec![(format!("{prefix}.weight"), vec![d_out, d_in]), (format!("{prefix}.bias"), vec![d_out])]
-}
-
-/// `{prefix}.weight` and `{prefix}.bias`, both `[d]`.
-pub fn norm_shapes(prefix: &str, d: usize) -> Vec<(String, Vec<usize>)> {
-    vec![(format!("{prefix}.weight"), vec![d]), (format!("{prefix}.bias"), vec![d])]
-}
-
 /// `Sam2Attention`: q/k/v projected to `hidden / downsample_rate`, multi-head
 /// attention (scale `head_dim^-0.5`), projected back.
 #[derive(Debug)]
@@ -107,23 +95,21 @@ struct Attention {
 }
 
 impl Attention {
-    fn load(w: &mut Weights, prefix: &str, hidden: usize, internal: usize, heads: usize) -> Result<Self> {
+    fn load(w: &Weights, hidden: usize, internal: usize, heads: usize) -> Result<Self> {
         Ok(Attention {
-            q: Linear::load(w, &format!("{prefix}.q_proj"), hidden, internal, true)?,
-            k: Linear::load(w, &format!("{prefix}.k_proj"), hidden, internal, true)?,
-            v: Linear::load(w, &format!("{prefix}.v_proj"), hidden, internal, true)?,
-            o: Linear::load(w, &format!("{prefix}.o_proj"), internal, hidden, true)?,
+            q: Linear::load(&w.pp("q_proj"), hidden, internal, true)?,
+            k: Linear::load(&w.pp("k_proj"), hidden, internal, true)?,
+            v: Linear::load(&w.pp("v_proj"), hidden, internal, true)?,
+            o: Linear::load(&w.pp("o_proj"), internal, hidden, true)?,
             heads,
         })
     }
 
-    fn shapes(prefix: &str, hidden: usize, internal: usize) -> Vec<(String, Vec<usize>)> {
-        let mut v = Vec::new();
+    fn shapes(s: &ShapeList, hidden: usize, internal: usize) {
         for n in ["q_proj", "k_proj", "v_proj"] {
-            v.extend(linear_shapes(&format!("{prefix}.{n}"), hidden, internal));
+            s.linear(n, hidden, internal);
         }
-        v.extend(linear_shapes(&format!("{prefix}.o_proj"), internal, hidden));
-        v
+        s.linear("o_proj", internal, hidden);
     }
 
     /// `query` `[B, Tq, C]`, `key`/`value` `[B, Tk, C]` -> `[B, Tq, C]`.
@@ -162,36 +148,35 @@ struct TwoWayBlock {
 const TORCH_LN_EPS: f64 = 1e-5;
 
 impl TwoWayBlock {
-    fn load(w: &mut Weights, prefix: &str, cfg: &MaskDecoderConfig, skip_first_layer_pe: bool) -> Result<Self> {
+    fn load(w: &Weights, cfg: &MaskDecoderConfig, skip_first_layer_pe: bool) -> Result<Self> {
         let c = cfg.hidden_size;
         let internal = c / cfg.attention_downsample_rate;
         let heads = cfg.num_attention_heads;
-        let ln = |w: &mut Weights, n: &str| LayerNorm::load(w, &format!("{prefix}.{n}"), c, TORCH_LN_EPS);
+        let ln = |w: &Weights, n: &str| LayerNorm::load(&w.pp(n), c, TORCH_LN_EPS);
         Ok(TwoWayBlock {
-            self_attn: Attention::load(w, &format!("{prefix}.self_attn"), c, c, heads)?,
+            self_attn: Attention::load(&w.pp("self_attn"), c, c, heads)?,
             layer_norm1: ln(w, "layer_norm1")?,
-            cross_attn_token_to_image: Attention::load(w, &format!("{prefix}.cross_attn_token_to_image"), c, internal, heads)?,
+            cross_attn_token_to_image: Attention::load(&w.pp("cross_attn_token_to_image"), c, internal, heads)?,
             layer_norm2: ln(w, "layer_norm2")?,
             // As transformers builds it: the MLP depth is the number of two-way blocks.
-            mlp: FeedForward::load(w, &format!("{prefix}.mlp"), c, cfg.mlp_dim, c, cfg.num_hidden_layers, Activation::Relu, false)?,
+            mlp: FeedForward::load(&w.pp("mlp"), c, cfg.mlp_dim, c, cfg.num_hidden_layers, Activation::Relu, false)?,
             layer_norm3: ln(w, "layer_norm3")?,
             layer_norm4: ln(w, "layer_norm4")?,
-            cross_attn_image_to_token: Attention::load(w, &format!("{prefix}.cross_attn_image_to_token"), c, internal, heads)?,
+            cross_attn_image_to_token: Attention::load(&w.pp("cross_attn_image_to_token"), c, internal, heads)?,
             skip_first_layer_pe,
         })
     }
 
-    fn shapes(prefix: &str, cfg: &MaskDecoderConfig) -> Vec<(String, Vec<usize>)> {
+    fn shapes(s: &ShapeList, cfg: &MaskDecoderConfig) {
         let c = cfg.hidden_size;
         let internal = c / cfg.attention_downsample_rate;
-        let mut v = Attention::shapes(&format!("{prefix}.self_attn"), c, c);
-        v.extend(Attention::shapes(&format!("{prefix}.cross_attn_token_to_image"), c, internal));
-        v.extend(Attention::shapes(&format!("{prefix}.cross_attn_image_to_token"), c, internal));
-        v.extend(FeedForward::shapes(&format!("{prefix}.mlp"), c, cfg.mlp_dim, c, cfg.num_hidden_layers));
+        Attention::shapes(&s.pp("self_attn"), c, c);
+        Attention::shapes(&s.pp("cross_attn_token_to_image"), c, internal);
+        Attention::shapes(&s.pp("cross_attn_image_to_token"), c, internal);
+        FeedForward::shapes(&s.pp("mlp"), c, cfg.mlp_dim, c, cfg.num_hidden_layers);
         for n in ["layer_norm1", "layer_norm2", "layer_norm3", "layer_norm4"] {
-            v.extend(norm_shapes(&format!("{prefix}.{n}"), c));
+            s.norm(n, c);
         }
-        v
     }
 
     fn forward(&self, queries: Tensor<3>, keys: Tensor<3>, query_pe: &Tensor<3>, key_pe: &Tensor<3>) -> (Tensor<3>, Tensor<3>) {
@@ -226,35 +211,32 @@ pub struct TwoWayTransformer {
 }
 
 impl TwoWayTransformer {
-    /// Loads `{prefix}.layers.{i}`, `{prefix}.final_attn_token_to_image`, `{prefix}.layer_norm_final_attn`.
-    pub fn load(w: &mut Weights, prefix: &str, cfg: &MaskDecoderConfig) -> Result<Self> {
+    /// Loads `layers.{i}`, `final_attn_token_to_image` and `layer_norm_final_attn` of the scope `w` is in.
+    pub fn load(w: &Weights, cfg: &MaskDecoderConfig) -> Result<Self> {
         let c = cfg.hidden_size;
         let layers = (0..cfg.num_hidden_layers)
-            .map(|i| TwoWayBlock::load(w, &format!("{prefix}.layers.{i}"), cfg, i == 0))
+            .map(|i| TwoWayBlock::load(&w.pp("layers").pp(i), cfg, i == 0))
             .collect::<Result<Vec<_>>>()?;
         Ok(TwoWayTransformer {
             layers,
             final_attn_token_to_image: Attention::load(
-                w,
-                &format!("{prefix}.final_attn_token_to_image"),
+                &w.pp("final_attn_token_to_image"),
                 c,
                 c / cfg.attention_downsample_rate,
                 cfg.num_attention_heads,
             )?,
-            layer_norm_final_attn: LayerNorm::load(w, &format!("{prefix}.layer_norm_final_attn"), c, TORCH_LN_EPS)?,
+            layer_norm_final_attn: LayerNorm::load(&w.pp("layer_norm_final_attn"), c, TORCH_LN_EPS)?,
         })
     }
 
-    /// Tensor names and shapes, for random checkpoints.
-    pub fn shapes(prefix: &str, cfg: &MaskDecoderConfig) -> Vec<(String, Vec<usize>)> {
+    /// Lists its tensors in `s` (for random checkpoints).
+    pub fn shapes(s: &ShapeList, cfg: &MaskDecoderConfig) {
         let c = cfg.hidden_size;
-        let mut v = Vec::new();
         for i in 0..cfg.num_hidden_layers {
-            v.extend(TwoWayBlock::shapes(&format!("{prefix}.layers.{i}"), cfg));
+            TwoWayBlock::shapes(&s.pp("layers").pp(i), cfg);
         }
-        v.extend(Attention::shapes(&format!("{prefix}.final_attn_token_to_image"), c, c / cfg.attention_downsample_rate));
-        v.extend(norm_shapes(&format!("{prefix}.layer_norm_final_attn"), c));
-        v
+        Attention::shapes(&s.pp("final_attn_token_to_image"), c, c / cfg.attention_downsample_rate);
+        s.norm("layer_norm_final_attn", c);
     }
 
     /// `tokens` `[B, T, C]` (also their positional embedding), `image` and
