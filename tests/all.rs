@@ -17,4 +17,5 @@ mod robot;
 mod sam2;
 mod serve;
 mod sim;
+mod stitch;
 mod train;

@@ -8,6 +8,7 @@
 pub mod debug;
 pub mod object_embedding;
 pub mod policy;
+pub mod stitch;
 pub mod stop;
 pub mod views;
 
