@@ -11,7 +11,11 @@
 //! | `{"cmd": "shutdown"}` | nothing; then the server exits (so does it at end of input) |
 //!
 //! `VIEWS` is a directory holding views `0`..`3`, or a list of four items, each
-//! a path or `{"base64": "<the PNG/JPEG file's bytes>"}`. `"id"` (any JSON
+//! a path or `{"base64": "<the PNG/JPEG file's bytes>"}`. Instead of `"views"`, a
+//! request may give `"cameras": DIR`, Spot's five raw cameras of one capture
+//! ([`crate::pipeline::stitch::views_from_camera_dir`]): the server stitches the
+//! front view itself and takes the views in the order the reference collects
+//! them (docs/SPOT.md). `"id"` (any JSON
 //! value) is echoed. A request that cannot be served gets
 //! `{"id": ..., "ok": false, "error": "..."}` and the server keeps serving.
 //!
@@ -113,8 +117,8 @@ pub enum Request {
 /// misspelt field is never silently ignored.
 fn fields(cmd: &str) -> &'static [&'static str] {
     match cmd {
-        "set_goal" => &["views", "prompt"],
-        "step" => &["views"],
+        "set_goal" => &["views", "cameras", "prompt"],
+        "step" => &["views", "cameras"],
         _ => &[],
     }
 }
@@ -131,7 +135,12 @@ pub fn parse_request(req: &Value) -> Result<Request> {
     }
     let views = || {
         let t = std::time::Instant::now();
-        let views = parse_views(req.get("views").unwrap_or(&Value::Null))?;
+        let views = match (req.get("views"), req.get("cameras")) {
+            (Some(_), Some(_)) => return Err(Error::Input(format!("{cmd}: give \"views\" or \"cameras\", not both"))),
+            (None, Some(Value::String(dir))) => ViewSet::new(crate::pipeline::stitch::views_from_camera_dir(Path::new(dir))?)?,
+            (None, Some(other)) => return Err(Error::Input(format!("\"cameras\" must be a directory (the five cameras of one capture), found {other}"))),
+            (views, None) => parse_views(views.unwrap_or(&Value::Null))?,
+        };
         Ok::<_, Error>((views, t.elapsed().as_secs_f64() * 1e3))
     };
     match cmd {

@@ -127,3 +127,35 @@ fn camera_json_errors_name_the_field() {
     let e = stitch::stitch_front(&right, &file).unwrap_err().to_string();
     assert!(e.contains("front_left") && e.contains(FRONT_RIGHT), "{e}");
 }
+
+/// A camera directory (the two front cameras' JSON + images, the side images) gives the
+/// reference's four views; `serve` takes the same directory as `"cameras"`.
+#[test]
+fn camera_dir_gives_reference_views_and_serve_reads_it() {
+    let root = common::fixture_root("stitch");
+    let tmp = common::tempdir();
+    let dir = tmp.path().join("capture");
+    common::copy_dir(&root.join("spot_like"), &dir);
+    for name in [stitch::LEFT, stitch::BACK, stitch::RIGHT] {
+        std::fs::copy(root.join("views").join(format!("{name}.png")), dir.join(format!("{name}.png"))).unwrap();
+    }
+    let views = stitch::views_from_camera_dir(&dir).unwrap();
+    let want = [
+        load_png(&root.join("spot_like").join("stitched.png")),
+        load_png(&root.join("views").join(format!("{}.expected.png", stitch::LEFT))),
+        load_png(&root.join("views").join(format!("{}.expected.png", stitch::BACK))),
+        load_png(&root.join("views").join(format!("{}.expected.png", stitch::RIGHT))),
+    ];
+    for (i, (got, want)) in views.iter().zip(&want).enumerate() {
+        assert_eq!(compare(got, want), (0, 0), "view {i}");
+    }
+    let req = serde_json::json!({"cmd": "step", "cameras": dir.to_str().unwrap()});
+    assert!(lastmeter::serve::parse_request(&req).is_ok());
+    // A missing side image and both fields at once are errors that say what to fix.
+    std::fs::remove_file(dir.join(format!("{}.png", stitch::BACK))).unwrap();
+    let e = stitch::views_from_camera_dir(&dir).unwrap_err().to_string();
+    assert!(e.contains("back_fisheye_image.png, .jpg or .jpeg is missing"), "{e}");
+    let both = serde_json::json!({"cmd": "step", "cameras": dir.to_str().unwrap(), "views": "x"});
+    let e = lastmeter::serve::parse_request(&both).err().unwrap().to_string();
+    assert!(e.contains("not both"), "{e}");
+}

@@ -608,6 +608,27 @@ pub fn reference_views(front_left: &CameraImage, front_right: &CameraImage, left
     Ok(vec![front, left.clone(), back.clone(), image::imageops::rotate180(right)])
 }
 
+/// The five cameras of one capture, as a directory: `frontleft_fisheye_image.json` and
+/// `frontright_fisheye_image.json` (the JSON form of [`CameraModel`], each with its image), and
+/// the side cameras' images `left_fisheye_image`, `back_fisheye_image`, `right_fisheye_image`
+/// (`.png`, `.jpg` or `.jpeg`; the reference uses only their pixels). Returns
+/// [`reference_views`]: the four views in the order the reference collects them.
+pub fn views_from_camera_dir(dir: &Path) -> Result<Vec<RgbImage>> {
+    if !dir.is_dir() {
+        return Err(Error::Input(format!("cameras {}: no such directory", dir.display())));
+    }
+    let front = |name: &str| CameraImage::from_json_file(dir.join(format!("{name}.json")));
+    let (front_left, front_right) = (front(FRONT_LEFT)?, front(FRONT_RIGHT)?);
+    let side = |name: &str| -> Result<RgbImage> {
+        let path = ["png", "jpg", "jpeg"].iter().map(|ext| dir.join(format!("{name}.{ext}"))).find(|p| p.is_file()).ok_or_else(|| {
+            Error::Input(format!("cameras {}: {name}.png, .jpg or .jpeg is missing", dir.display()))
+        })?;
+        // As the camera gave it: the resize to the pipeline's view size is `ViewSet::new`'s.
+        Ok(crate::pipeline::views::decode_image(&crate::pipeline::views::read_view_file(&path)?, &path)?.to_rgb8())
+    };
+    reference_views(&front_left, &front_right, &side(LEFT)?, &side(BACK)?, &side(RIGHT)?)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
