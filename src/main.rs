@@ -171,6 +171,10 @@ enum Command {
         /// The previous step's box x1,y1,x2,y2 (used with --choose previous).
         #[arg(long, value_delimiter = ',', value_name = "X1,Y1,X2,Y2", allow_hyphen_values = true)]
         previous_box: Option<Vec<f32>>,
+        /// --goal and --current are captures of Spot's five cameras (docs/SPOT.md), stitched and
+        /// ordered as the reference does, instead of view directories.
+        #[arg(long)]
+        cameras: bool,
         #[command(flatten)]
         debug: DebugArgs,
         #[command(flatten)]
@@ -323,7 +327,10 @@ fn has_weights(dir: &Path) -> bool {
 }
 
 /// Set goal, step once, print the JSON (and debug images). A view directory left out is the
-/// bundled set of that name (`goal`, `moved`), built into the binary.
+/// bundled set of that name (`goal`, `moved`), built into the binary; with `cameras` the
+/// directories are captures of Spot's five cameras.
+// The step's inputs as `step` and `demo` parse them; a struct would only rename them.
+#[allow(clippy::too_many_arguments)]
 fn one_step(
     mut policy: Policy,
     mut timings: Timings,
@@ -331,9 +338,14 @@ fn one_step(
     current: Option<&Path>,
     prompt: &str,
     previous_box: Option<[f32; 4]>,
+    cameras: bool,
     debug_dir: Option<&Path>,
 ) -> lastmeter::Result<serde_json::Value> {
-    let load = |dir: Option<&Path>, bundled: &str| dir.map_or_else(|| lastmeter::pipeline::views::bundled(bundled), ViewSet::from_dir);
+    let load = |dir: Option<&Path>, bundled: &str| match dir {
+        None => lastmeter::pipeline::views::bundled(bundled),
+        Some(dir) if cameras => ViewSet::new(lastmeter::pipeline::stitch::views_from_camera_dir(dir)?),
+        Some(dir) => ViewSet::from_dir(dir),
+    };
     let goal_views = timings.time("load_goal_views", || load(goal, "goal"))?;
     let current_views = timings.time("load_current_views", || load(current, "moved"))?;
     let t = Instant::now();
@@ -435,7 +447,7 @@ fn run(cli: Cli) -> lastmeter::Result<()> {
             }
             Ok(())
         }
-        Command::Step { weights, goal, current, prompt, previous_box, debug, policy } => {
+        Command::Step { weights, goal, current, prompt, previous_box, cameras, debug, policy } => {
             lastmeter::pipeline::policy::normalize_prompt(&prompt)?;
             let debug_dir = debug.checked()?;
             let previous = match previous_box.as_deref() {
@@ -447,7 +459,7 @@ fn run(cli: Cli) -> lastmeter::Result<()> {
             let device = policy.compute.init()?;
             let mut timings = Timings::default();
             let p = timings.time("load_models", || Policy::load(&weights, &device, policy.config()))?;
-            let json = one_step(p, timings, Some(&goal), Some(&current), &prompt, previous, debug_dir)?;
+            let json = one_step(p, timings, Some(&goal), Some(&current), &prompt, previous, cameras, debug_dir)?;
             println!("{json}");
             Ok(())
         }
@@ -499,7 +511,7 @@ fn run(cli: Cli) -> lastmeter::Result<()> {
                 timings.time("random_models", || Models::random_real(seed, &device))?
             };
             let p = Policy::new(models, policy.config());
-            let mut json = one_step(p, timings, goal.as_deref(), current.as_deref(), &prompt, None, debug_dir)?;
+            let mut json = one_step(p, timings, goal.as_deref(), current.as_deref(), &prompt, None, false, debug_dir)?;
             json["weights"] = if real { weights.display().to_string().into() } else { format!("random (seed {seed}): the action is meaningless").into() };
             println!("{}", serde_json::to_string_pretty(&json).expect("json"));
             Ok(())

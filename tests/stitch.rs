@@ -159,3 +159,37 @@ fn camera_dir_gives_reference_views_and_serve_reads_it() {
     let e = lastmeter::serve::parse_request(&both).err().unwrap().to_string();
     assert!(e.contains("not both"), "{e}");
 }
+
+/// `lastmeter step --cameras` stitches both captures itself; a view directory given as a
+/// capture is one error naming the missing camera file.
+#[test]
+fn step_cli_takes_camera_captures() {
+    let root = common::fixture_root("stitch");
+    let tmp = common::tempdir();
+    let capture = tmp.path().join("capture");
+    common::copy_dir(&root.join("spot_like"), &capture);
+    for name in [stitch::LEFT, stitch::BACK, stitch::RIGHT] {
+        std::fs::copy(root.join("views").join(format!("{name}.png")), capture.join(format!("{name}.png"))).unwrap();
+    }
+    let weights = common::fixture_root("e2e").join("weights");
+    let run = |goal: &Path| {
+        std::process::Command::new(env!("CARGO_BIN_EXE_lastmeter"))
+            .args(["step", "--cameras", "--prompt", "chair", "--weights"])
+            .arg(&weights)
+            .arg("--goal")
+            .arg(goal)
+            .arg("--current")
+            .arg(&capture)
+            .output()
+            .unwrap()
+    };
+    let o = run(&capture);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let json: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert!(json["action"].is_object(), "{json}");
+    let views = tmp.path().join("views");
+    std::fs::create_dir(&views).unwrap();
+    let o = run(&views);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success() && err.contains("frontleft_fisheye_image.json") && err.lines().count() == 1, "{err}");
+}
