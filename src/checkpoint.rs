@@ -421,11 +421,14 @@ impl Weights {
     }
 }
 
+/// A tensor's name and shape.
+pub type NamedShape = (String, Vec<usize>);
+
 /// Tensor names and shapes of a checkpoint, listed in the scopes its loader reads them in, as
 /// [`Weights::pp`] (for random checkpoints: the list's order is the order values are drawn in).
 #[derive(Debug, Clone, Default)]
 pub struct ShapeList {
-    list: Rc<RefCell<Vec<(String, Vec<usize>)>>>,
+    list: Rc<RefCell<Vec<NamedShape>>>,
     prefix: String,
 }
 
@@ -455,7 +458,7 @@ impl ShapeList {
     }
 
     /// Everything listed through this list and its scopes.
-    pub fn into_vec(self) -> Vec<(String, Vec<usize>)> {
+    pub fn into_vec(self) -> Vec<NamedShape> {
         self.list.borrow().clone()
     }
 }
@@ -483,10 +486,10 @@ impl Checkpoint {
             return Err(Error::io(&dir, std::io::Error::new(std::io::ErrorKind::NotFound, "checkpoint directory not found")));
         }
         let config_path = dir.join("config.json");
-        if !config_path.exists() {
-            if let Some(hint) = checkpoint_hint(&dir) {
-                return Err(Error::Input(format!("{}: not a checkpoint directory (no config.json); {hint}", dir.display())));
-            }
+        if !config_path.exists()
+            && let Some(hint) = checkpoint_hint(&dir)
+        {
+            return Err(Error::Input(format!("{}: not a checkpoint directory (no config.json); {hint}", dir.display())));
         }
         let text = std::fs::read_to_string(&config_path).map_err(|e| Error::io(&config_path, e))?;
         let config = serde_json::from_str(&text).map_err(|e| Error::Json { path: config_path.clone(), source: e })?;

@@ -213,13 +213,16 @@ fn map(path: &Path) -> Result<memmap2::Mmap> {
     unsafe { memmap2::Mmap::map(&f) }.map_err(|e| Error::io(path, e))
 }
 
+/// One tensor to write: name, dtype, shape, little-endian bytes.
+type RawTensor<'a> = (String, safetensors::Dtype, Vec<usize>, Cow<'a, [u8]>);
+
 /// Writes the tensors of several safetensors shards or torch state dicts (`(file name, path)`:
 /// the name says which) into one `model.safetensors` at `target`, names and dtypes unchanged.
 fn merge_weights(sources: &[(String, PathBuf)], target: &Path) -> Result<usize> {
     let maps: Vec<memmap2::Mmap> = sources.iter().map(|(_, p)| map(p)).collect::<Result<_>>()?;
-    let mut tensors: Vec<(String, safetensors::Dtype, Vec<usize>, Cow<[u8]>)> = Vec::new();
+    let mut tensors: Vec<RawTensor> = Vec::new();
     for ((file, path), bytes) in sources.iter().zip(&maps) {
-        let part: Vec<(String, safetensors::Dtype, Vec<usize>, Cow<[u8]>)> = if file.ends_with(".safetensors") {
+        let part: Vec<RawTensor> = if file.ends_with(".safetensors") {
             let st = safetensors::SafeTensors::deserialize(bytes).map_err(|e| Error::Safetensors { path: path.clone(), message: e.to_string() })?;
             st.tensors().into_iter().map(|(k, v)| (k, v.dtype(), v.shape().to_vec(), Cow::Borrowed(v.data()))).collect()
         } else {

@@ -79,10 +79,10 @@ fn handle(mut s: TcpStream, repos: &BTreeMap<String, Files>, faults: &Mutex<Faul
         if reader.read_line(&mut h)? == 0 || h.trim().is_empty() {
             break;
         }
-        if let Some((k, v)) = h.split_once(':') {
-            if k.eq_ignore_ascii_case("range") {
-                range = Some(v.trim().trim_start_matches("bytes=").to_string());
-            }
+        if let Some((k, v)) = h.split_once(':')
+            && k.eq_ignore_ascii_case("range")
+        {
+            range = Some(v.trim().trim_start_matches("bytes=").to_string());
         }
     }
     log.lock().unwrap().push(format!("{path} {}", range.clone().unwrap_or_default()));

@@ -48,6 +48,9 @@ use crate::train::extract::{self, ExtractOptions, Undetected};
 use crate::train::trainer::{self, TrainOptions};
 use crate::output::write_atomic;
 
+/// Starts with their index among the 715 training starts.
+type IndexedStarts = Vec<(usize, Start)>;
+
 /// `lastmeter sim experiment`.
 #[derive(Args, Debug, Clone)]
 pub struct ExperimentArgs {
@@ -220,7 +223,7 @@ impl Experiment {
     }
 
     /// The training starts (index among the 715, start) and which of them are held out.
-    fn starts(&self) -> Result<(Vec<(usize, Start)>, Vec<bool>)> {
+    fn starts(&self) -> Result<(IndexedStarts, Vec<bool>)> {
         let starts = collect::selected_starts(self.args.subset)?;
         let n = self.args.val_every_nth;
         let held_out = (0..starts.len()).map(|k| n > 0 && k % n == n - 1).collect();

@@ -31,8 +31,11 @@ pub struct Imported {
     pub ignored: Vec<String>,
 }
 
+/// Tensors of a state dict with their names.
+type StateDict = Vec<(String, PtTensor)>;
+
 /// The decoder's tensors of a state dict, by their ScoreMlp5 names.
-fn decoder_tensors(pth: &Path, sd: Vec<(String, PtTensor)>) -> Result<(Vec<(String, PtTensor)>, Vec<String>)> {
+fn decoder_tensors(pth: &Path, sd: StateDict) -> Result<(StateDict, Vec<String>)> {
     let strip = |k: &str| k.strip_prefix("module.").unwrap_or(k).to_string();
     let mut sd: Vec<(String, PtTensor)> = sd.into_iter().map(|(k, t)| (strip(&k), t)).collect();
     let mut ignored = Vec::new();

@@ -186,7 +186,10 @@ fn u64_at(b: &[u8], at: usize) -> u64 {
 }
 
 /// The entries of a zip archive: name -> (data start, size), stored entries only.
-fn zip_entries(path: &Path, b: &[u8]) -> Result<HashMap<String, (usize, usize)>> {
+type Entries = HashMap<String, (usize, usize)>;
+
+/// The stored entries of the zip archive `b` ([`Entries`]).
+fn zip_entries(path: &Path, b: &[u8]) -> Result<Entries> {
     const EOCD: u32 = 0x0605_4b50;
     if b.len() < 22 {
         return Err(bad(path, format!("{} bytes, too short for a zip archive (truncated?)", b.len())));
@@ -498,7 +501,7 @@ fn unpickle(path: &Path, p: &[u8]) -> Result<Value> {
 }
 
 /// The archive's pickle, run: the value it builds, its zip entries and their prefix (`<name>/`).
-fn load(path: &Path, file: &[u8]) -> Result<(Value, HashMap<String, (usize, usize)>, String)> {
+fn load(path: &Path, file: &[u8]) -> Result<(Value, Entries, String)> {
     let entries = zip_entries(path, file)?;
     let pkl = entries
         .keys()
@@ -518,7 +521,7 @@ fn load(path: &Path, file: &[u8]) -> Result<(Value, HashMap<String, (usize, usiz
 }
 
 /// Where the tensor `value` lies in the archive, checked against its storage.
-fn locate(path: &Path, value: Value, entries: &HashMap<String, (usize, usize)>, prefix: &str, what: &str) -> Result<PtTensor> {
+fn locate(path: &Path, value: Value, entries: &Entries, prefix: &str, what: &str) -> Result<PtTensor> {
     let Value::Tensor { dtype, key, numel, offset, size, stride } = value else {
         return Err(bad(path, format!("{what} is {}", describe(&value))));
     };
