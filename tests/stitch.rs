@@ -128,17 +128,24 @@ fn camera_json_errors_name_the_field() {
     assert!(e.contains("front_left") && e.contains(FRONT_RIGHT), "{e}");
 }
 
+/// A capture directory in `parent`: the `spot_like` front pair and the side images.
+fn capture(parent: &Path) -> std::path::PathBuf {
+    let root = common::fixture_root("stitch");
+    let dir = parent.join("capture");
+    common::copy_dir(&root.join("spot_like"), &dir);
+    for name in [stitch::LEFT, stitch::BACK, stitch::RIGHT] {
+        std::fs::copy(root.join("views").join(format!("{name}.png")), dir.join(format!("{name}.png"))).unwrap();
+    }
+    dir
+}
+
 /// A camera directory (the two front cameras' JSON + images, the side images) gives the
 /// reference's four views; `serve` takes the same directory as `"cameras"`.
 #[test]
 fn camera_dir_gives_reference_views_and_serve_reads_it() {
     let root = common::fixture_root("stitch");
     let tmp = common::tempdir();
-    let dir = tmp.path().join("capture");
-    common::copy_dir(&root.join("spot_like"), &dir);
-    for name in [stitch::LEFT, stitch::BACK, stitch::RIGHT] {
-        std::fs::copy(root.join("views").join(format!("{name}.png")), dir.join(format!("{name}.png"))).unwrap();
-    }
+    let dir = capture(tmp.path());
     let views = stitch::views_from_camera_dir(&dir).unwrap();
     let want = [
         load_png(&root.join("spot_like").join("stitched.png")),
@@ -164,13 +171,8 @@ fn camera_dir_gives_reference_views_and_serve_reads_it() {
 /// capture is one error naming the missing camera file.
 #[test]
 fn step_cli_takes_camera_captures() {
-    let root = common::fixture_root("stitch");
     let tmp = common::tempdir();
-    let capture = tmp.path().join("capture");
-    common::copy_dir(&root.join("spot_like"), &capture);
-    for name in [stitch::LEFT, stitch::BACK, stitch::RIGHT] {
-        std::fs::copy(root.join("views").join(format!("{name}.png")), capture.join(format!("{name}.png"))).unwrap();
-    }
+    let capture = capture(tmp.path());
     let weights = common::fixture_root("e2e").join("weights");
     let run = |goal: &Path| {
         std::process::Command::new(env!("CARGO_BIN_EXE_lastmeter"))
