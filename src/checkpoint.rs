@@ -457,9 +457,9 @@ impl ShapeList {
         s.add("bias", [d]);
     }
 
-    /// Everything listed through this list and its scopes.
+    /// Everything listed through this list and its scopes (all of them share one list).
     pub fn into_vec(self) -> Vec<NamedShape> {
-        self.list.borrow().clone()
+        std::mem::take(&mut *self.list.borrow_mut())
     }
 }
 

@@ -23,6 +23,7 @@ pub mod serve;
 pub mod signal;
 pub mod sim;
 pub mod train;
+pub mod vec3;
 
 pub use error::{Error, Result};
 /// `lastmeter validate`'s evaluation, by its older path.

@@ -161,7 +161,7 @@ fn camera_dir_gives_reference_views_and_serve_reads_it() {
     // A missing side image and both fields at once are errors that say what to fix.
     std::fs::remove_file(dir.join(format!("{}.png", stitch::BACK))).unwrap();
     let e = stitch::views_from_camera_dir(&dir).unwrap_err().to_string();
-    assert!(e.contains("back_fisheye_image.png, .jpg or .jpeg is missing"), "{e}");
+    assert!(e.contains("back_fisheye_image.jpg, .jpeg, .png is missing"), "{e}");
     let both = serde_json::json!({"cmd": "step", "cameras": dir.to_str().unwrap(), "views": "x"});
     let e = lastmeter::serve::parse_request(&both).err().unwrap().to_string();
     assert!(e.contains("not both"), "{e}");

@@ -39,6 +39,8 @@ use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use crate::error::{Error, Result};
+use crate::pipeline::views::EXTENSIONS;
+use crate::vec3::{V3, add, cross, dot, scale, sub};
 
 /// Output width of the stitched front view (`StitchingCamera.FRONT_IMAGE_WIDTH`).
 pub const FRONT_WIDTH: u32 = 1080;
@@ -298,7 +300,6 @@ impl CameraImage {
 // renormalises, and `to_matrix` uses the `1 - 2(y^2 + z^2)` form, which for a slightly non-unit
 // quaternion differs from the rotation `q p q*` gives. Matching the reference means both.
 
-type V3 = [f64; 3];
 type Q = [f64; 4];
 
 /// Hamilton product `a b`.
@@ -365,26 +366,6 @@ impl Pose {
             [r[2][0], r[2][1], r[2][2], self.p[2]],
         ]
     }
-}
-
-fn add(a: V3, b: V3) -> V3 {
-    [a[0] + b[0], a[1] + b[1], a[2] + b[2]]
-}
-
-fn sub(a: V3, b: V3) -> V3 {
-    [a[0] - b[0], a[1] - b[1], a[2] - b[2]]
-}
-
-fn scale(a: V3, k: f64) -> V3 {
-    [a[0] * k, a[1] * k, a[2] * k]
-}
-
-fn dot(a: V3, b: V3) -> f64 {
-    a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
-}
-
-fn cross(a: V3, b: V3) -> V3 {
-    [a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]]
 }
 
 /// `normalize` of the reference: an error on a zero vector (it raises ValueError there).
@@ -589,11 +570,6 @@ fn shade(cam: &VirtualCamera, cameras: &[Projector; 2], gx: f64, gy: f64) -> [u8
     std::array::from_fn(|c| ((c1[c] * k1 + c2[c] * k2).clamp(0.0, 1.0) * 255.0 + 0.5).floor() as u8)
 }
 
-/// `ImageFetcher.ROTATION_ANGLE` of the three other cameras, degrees counter-clockwise (PIL's
-/// `Image.rotate`): left 0, back 0, right 180. (The front cameras' -78 and -102 apply only to the
-/// reference's five-image path; the stitch takes them unrotated.)
-pub const VIEW_ROTATION_DEGREES: [(&str, u32); 3] = [(LEFT, 0), (BACK, 0), (RIGHT, 180)];
-
 /// The four views of `ImageFetcher(robot, use_front_stitching=True).get_images()`, in its order:
 /// `[front stitched (1080 x 720), left, back, right rotated 180 degrees]` (its `SOURCE_NUMBER`
 /// minus one: left 2, back 3, right 4; front stitched at 0).
@@ -603,8 +579,9 @@ pub const VIEW_ROTATION_DEGREES: [(&str, u32); 3] = [(LEFT, 0), (BACK, 0), (RIGH
 /// reference's index 1 is the LEFT camera and 3 the RIGHT one.
 pub fn reference_views(front_left: &CameraImage, front_right: &CameraImage, left: &RgbImage, back: &RgbImage, right: &RgbImage) -> Result<Vec<RgbImage>> {
     let front = stitch_front(front_left, front_right)?;
-    // PIL's rotate(0) is a copy and rotate(180) an exact flip of both axes (its fast paths), so
-    // no resampling is involved.
+    // `ImageFetcher.ROTATION_ANGLE`: left 0, back 0, right 180 degrees (the front cameras' -78
+    // and -102 apply only to its five-image path). PIL's rotate(0) is a copy and rotate(180) an
+    // exact flip of both axes (its fast paths), so no resampling is involved.
     Ok(vec![front, left.clone(), back.clone(), image::imageops::rotate180(right)])
 }
 
@@ -620,8 +597,8 @@ pub fn views_from_camera_dir(dir: &Path) -> Result<Vec<RgbImage>> {
     let front = |name: &str| CameraImage::from_json_file(dir.join(format!("{name}.json")));
     let (front_left, front_right) = (front(FRONT_LEFT)?, front(FRONT_RIGHT)?);
     let side = |name: &str| -> Result<RgbImage> {
-        let path = ["png", "jpg", "jpeg"].iter().map(|ext| dir.join(format!("{name}.{ext}"))).find(|p| p.is_file()).ok_or_else(|| {
-            Error::Input(format!("cameras {}: {name}.png, .jpg or .jpeg is missing", dir.display()))
+        let path = EXTENSIONS.iter().map(|ext| dir.join(format!("{name}.{ext}"))).find(|p| p.is_file()).ok_or_else(|| {
+            Error::Input(format!("cameras {}: {name}.{} is missing", dir.display(), EXTENSIONS.join(", .")))
         })?;
         // As the camera gave it: the resize to the pipeline's view size is `ViewSet::new`'s.
         Ok(crate::pipeline::views::decode_image(&crate::pipeline::views::read_view_file(&path)?, &path)?.to_rgb8())

@@ -366,7 +366,7 @@ impl Experiment {
     /// Rolls `driver` out from the 49 evaluation starts in `scene_path` under `perturb`: one row.
     fn rollout_row(&mut self, name: &str, driver: Driver, decoder_id: Value, scene_path: &Path, perturb: Perturbation) -> Result<()> {
         let scene = Scene::load(scene_path)?;
-        let key = json!({
+        let mut key = json!({
             "scene": scene_identity(&scene)?,
             "decoder": decoder_id,
             "perception": self.perception().name(),
@@ -376,7 +376,6 @@ impl Experiment {
             "collisions": self.collisions(),
             "starts": self.args.eval_starts,
         });
-        let mut key = key;
         if let Driver::Policy { config, .. } = &driver {
             // Recorded only when off, so that rows made before the choice existed still match.
             if !config.aux_stop.enabled {

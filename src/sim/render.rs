@@ -15,6 +15,7 @@ use rayon::prelude::*;
 use super::scene::{Pose, Scene, TARGET_ID};
 use crate::error::Result;
 use crate::pipeline::Mask;
+use crate::vec3::{cross, dot, sub};
 use crate::pipeline::views::{NUM_VIEWS, PANORAMA_HEIGHT, PANORAMA_WIDTH, VIEW_HEIGHT, VIEW_WIDTH, ViewSet};
 
 /// Yaw of camera `i` in the robot frame: 0 front, 1 right, 2 back, 3 left (docs/DESIGN.md (One control step)'s view order).
@@ -64,15 +65,6 @@ struct Camera {
     near: f64,
 }
 
-fn dot(a: [f64; 3], b: [f64; 3]) -> f64 {
-    a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
-}
-fn sub(a: [f64; 3], b: [f64; 3]) -> [f64; 3] {
-    [a[0] - b[0], a[1] - b[1], a[2] - b[2]]
-}
-fn cross(a: [f64; 3], b: [f64; 3]) -> [f64; 3] {
-    [a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]]
-}
 fn normalize(a: [f64; 3]) -> [f64; 3] {
     let n = dot(a, a).sqrt();
     if n > 0.0 { [a[0] / n, a[1] / n, a[2] / n] } else { a }
