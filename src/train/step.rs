@@ -35,10 +35,15 @@ use super::model::Params;
 use crate::nn::cpu::adam::adam_apply;
 use crate::nn::cpu::math::{silu_backward, silu_into as silu};
 use crate::nn::cpu::strided::{Mat, matmul};
+use crate::nn::cpu::thin;
 use crate::error::{Error, Result};
 
 /// `c[m, n] = a[m, k] · b[k, n] + bias`, all row-major.
-fn linear(a: &[f32], m: usize, b: &[f32], k: usize, n: usize, bias: &[f32], c: &mut [f32]) {
+fn linear(a: &[f32], m: usize, b: &[f32], k: usize, n: usize, bias: &[f32], c: &mut [f32], use_thin: bool) {
+    if use_thin {
+        thin::forward(a, m, b, k, n, bias, c);
+        return;
+    }
     for r in 0..m {
         c[r * n..(r + 1) * n].copy_from_slice(&bias[..n]);
     }
@@ -69,6 +74,58 @@ thread_local! {
 /// One layer's Adam moments: the weight's first and second, then the bias's.
 type AdamMoments<'a> = (&'a mut [f32], &'a mut [f32], &'a mut [f32], &'a mut [f32]);
 
+/// The bias gradient `Σ_b dY` of `dy` `[b, d_out]`.
+fn column_sums(dy: &[f32], b: usize, d_out: usize) -> Vec<f32> {
+    let mut db = vec![0.0f32; d_out];
+    for r in 0..b {
+        for (acc, v) in db.iter_mut().zip(&dy[r * d_out..(r + 1) * d_out]) {
+            *acc += v;
+        }
+    }
+    db
+}
+
+/// One layer's backward with [`thin::backward`]: `dX` of its first `dx_rows` inputs (returned,
+/// `[b, dx_rows]`, before SiLU's derivative) and its weight and bias gradients to `sink`, in
+/// one pass over the weight.
+#[allow(clippy::too_many_arguments)]
+fn layer_backward_thin(
+    x: &[f32],
+    dy: &[f32],
+    b: usize,
+    d_in: usize,
+    d_out: usize,
+    dx_rows: usize,
+    w: &mut [f32],
+    bias: &mut [f32],
+    state: Option<AdamMoments>,
+    sink: &mut Sink,
+) -> Vec<f32> {
+    let db = column_sums(dy, b, d_out);
+    let mut dxt = vec![0.0f32; dx_rows * b];
+    match sink {
+        Sink::Adam { consts } => {
+            let (wm, wv, bm, bv) = state.expect("Adam moments");
+            let consts = *consts;
+            thin::backward(x, dy, b, d_in, d_out, w, [wm, wv], &mut dxt, dx_rows, |w, g, [m, v]| adam_apply(w, g, m, v, consts));
+            adam_apply(bias, &db, bm, bv, consts);
+        }
+        Sink::Collect(out) => {
+            let mut gw = vec![0.0f32; d_in * d_out];
+            thin::backward(x, dy, b, d_in, d_out, w, [&mut gw[..]], &mut dxt, dx_rows, |_, g, [o]| o.copy_from_slice(g));
+            out.push(gw);
+            out.push(db);
+        }
+    }
+    let mut dx = vec![0.0f32; b * dx_rows];
+    for (i, col) in dxt.chunks_exact(b.max(1)).enumerate() {
+        for (r, v) in col.iter().enumerate() {
+            dx[r * dx_rows + i] = *v;
+        }
+    }
+    dx
+}
+
 /// The gradient of one linear layer's weight `dW = Xᵀ dY` (`X` `[b, d_in]`,
 /// `dY` `[b, d_out]`) and bias `Σ_b dY`, handed to `sink` block of rows by block.
 #[allow(clippy::too_many_arguments)]
@@ -83,12 +140,7 @@ fn weight_grad(
     state: Option<AdamMoments>,
     sink: &mut Sink,
 ) {
-    let mut db = vec![0.0f32; d_out];
-    for r in 0..b {
-        for (acc, v) in db.iter_mut().zip(&dy[r * d_out..(r + 1) * d_out]) {
-            *acc += v;
-        }
-    }
+    let db = column_sums(dy, b, d_out);
     // Rows r0.. of Xᵀ: element (i, r) = x[r * d_in + r0 + i].
     let xt = |r0: usize| Mat { data: &x[r0..], rs: 1, cs: d_in };
     let dy = Mat::rows(dy, d_out);
@@ -181,9 +233,11 @@ fn dims(params: &Params) -> [(usize, usize); 7] {
     [(8, bh), (bh, t2), (2 * t2, h), (h, h), (h, h), (h, h), (h, 9)]
 }
 
-/// The forward, the loss and the backward of one batch; the gradients go to `sink`.
-/// Returns the loss and the `[b, 9]` logits.
-fn step_inner(w: &mut [&mut [f32]], boxes: &[f32], scores: &[f32], labels: &[[u8; 3]], d: [(usize, usize); 7], mut adam: Option<&mut Adam>, sink: &mut Sink) -> (f32, Vec<f32>) {
+/// The forward, the loss and the backward of one batch; the gradients go to `sink`. Every
+/// product runs through [`thin`] when `use_thin` (where the CPU has it), else through the
+/// `gemm` crate. Returns the loss and the `[b, 9]` logits.
+#[allow(clippy::too_many_arguments)]
+fn step_inner(w: &mut [&mut [f32]], boxes: &[f32], scores: &[f32], labels: &[[u8; 3]], d: [(usize, usize); 7], mut adam: Option<&mut Adam>, sink: &mut Sink, use_thin: bool) -> (f32, Vec<f32>) {
     let b = labels.len();
     let t2 = d[1].1;
     // Forward. xs[k] is the input of layer k, zs[k] its pre-activation output (k < 6).
@@ -193,7 +247,7 @@ fn step_inner(w: &mut [&mut [f32]], boxes: &[f32], scores: &[f32], labels: &[[u8
     for k in 0..7 {
         let (din, dout) = d[k];
         let mut z = vec![0.0f32; b * dout];
-        linear(&xs[k], b, &w[2 * k][..], din, dout, &w[2 * k + 1][..], &mut z);
+        linear(&xs[k], b, &w[2 * k][..], din, dout, &w[2 * k + 1][..], &mut z, use_thin);
         if k == 6 {
             zs.push(z);
             break;
@@ -238,6 +292,31 @@ fn step_inner(w: &mut [&mut [f32]], boxes: &[f32], scores: &[f32], labels: &[[u8
     let mut collected = Vec::new();
     for k in (0..7).rev() {
         let (din, dout) = d[k];
+        if use_thin {
+            // dX only for the box-feature columns of h₀ (layer 2) and none for the boxes (layer 0).
+            let dx_rows = match k {
+                0 => 0,
+                2 => t2,
+                _ => din,
+            };
+            let (wk, rest) = w.split_at_mut(2 * k + 1);
+            let state = adam.as_deref_mut().map(|a| {
+                let (m0, m1) = a.m.split_at_mut(2 * k + 1);
+                let (v0, v1) = a.v.split_at_mut(2 * k + 1);
+                (&mut m0[2 * k][..], &mut v0[2 * k][..], &mut m1[0][..], &mut v1[0][..])
+            });
+            let (wk, bk) = (&mut wk[2 * k], &mut rest[0]);
+            let mut dx = if matches!(sink, Sink::Adam { .. }) {
+                layer_backward_thin(&xs[k], &g, b, din, dout, dx_rows, wk, bk, state, sink)
+            } else {
+                layer_backward_thin(&xs[k], &g, b, din, dout, dx_rows, wk, bk, None, &mut Sink::Collect(&mut collected))
+            };
+            if k > 0 {
+                silu_backward(&zs[k - 1], &mut dx);
+                g = dx;
+            }
+            continue;
+        }
         let g_prev = if k > 0 {
             // dX = dY Wᵀ (for layer 2 only the box-feature columns of h₀: the first t2 rows of W).
             let cols = if k == 2 { t2 } else { din };
@@ -295,7 +374,7 @@ pub fn train_step(params: &mut Params, adam: &mut Adam, boxes: &[f32], scores: &
     let mut sink = Sink::Adam { consts: adam_consts(adam.lr, adam.step) };
     let (loss, logits) = {
         let mut w: Vec<&mut [f32]> = tensors.iter_mut().map(slice_mut).collect();
-        step_inner(&mut w, boxes, scores, labels, d, Some(adam), &mut sink)
+        step_inner(&mut w, boxes, scores, labels, d, Some(adam), &mut sink, thin::available())
     };
     put_back(params, tensors);
     Ok((loss, super::model::predictions(&logits)))
@@ -304,13 +383,18 @@ pub fn train_step(params: &mut Params, adam: &mut Adam, boxes: &[f32], scores: &
 /// The loss, `[b, 9]` logits and the gradients (one per parameter tensor, in
 /// [`Params::tensors`] order) of one batch, without an update (tests).
 pub fn gradients(params: &mut Params, boxes: &[f32], scores: &[f32], labels: &[[u8; 3]]) -> Result<(f32, Vec<f32>, Vec<Vec<f32>>)> {
+    gradients_on(params, boxes, scores, labels, thin::available())
+}
+
+/// [`gradients`] with the products of [`thin`] or (`use_thin` false) of the `gemm` crate.
+fn gradients_on(params: &mut Params, boxes: &[f32], scores: &[f32], labels: &[[u8; 3]], use_thin: bool) -> Result<(f32, Vec<f32>, Vec<Vec<f32>>)> {
     check(params, boxes, scores, labels)?;
     let d = dims(params);
     let mut tensors = take_params(params)?;
     let mut grads = Vec::new();
     let (loss, logits) = {
         let mut w: Vec<&mut [f32]> = tensors.iter_mut().map(slice_mut).collect();
-        step_inner(&mut w, boxes, scores, labels, d, None, &mut Sink::Collect(&mut grads))
+        step_inner(&mut w, boxes, scores, labels, d, None, &mut Sink::Collect(&mut grads), use_thin)
     };
     put_back(params, tensors);
     Ok((loss, logits, grads))
@@ -406,15 +490,18 @@ mod tests {
             let grads = loss.backward();
             let want: Vec<Vec<f32>> = leaves.iter().map(|l| host(l.grad(&grads).unwrap())).collect();
 
-            let (got_loss, got_logits, got) = gradients(&mut params, &boxes, &s, &c.labels).unwrap();
-            assert!(((got_loss - want_loss) / want_loss).abs() <= 1e-6, "config {k}: loss {got_loss} vs {want_loss}");
-            assert!(rel(&got_logits, &want_logits) <= 1e-5, "config {k}: logits {:e}", rel(&got_logits, &want_logits));
-            assert_eq!(got.len(), want.len());
-            for (i, (g, w)) in got.iter().zip(&want).enumerate() {
-                let e = rel(g, w);
-                eprintln!("config {k}: gradient {i} ({} values): {e:.2e}", w.len());
-                assert!(w.iter().any(|x| *x != 0.0), "config {k}: gradient {i} is zero: the case tests nothing");
-                assert!(e <= 1e-4, "config {k}: gradient of parameter {i}: worst difference {e:e} of its largest value");
+            // Both product paths: the thin kernels where the CPU has them, and the gemm crate.
+            for use_thin in [thin::available(), false] {
+                let (got_loss, got_logits, got) = gradients_on(&mut params, &boxes, &s, &c.labels, use_thin).unwrap();
+                assert!(((got_loss - want_loss) / want_loss).abs() <= 1e-6, "config {k}: loss {got_loss} vs {want_loss}");
+                assert!(rel(&got_logits, &want_logits) <= 1e-5, "config {k}: logits {:e}", rel(&got_logits, &want_logits));
+                assert_eq!(got.len(), want.len());
+                for (i, (g, w)) in got.iter().zip(&want).enumerate() {
+                    let e = rel(g, w);
+                    eprintln!("config {k} (thin: {use_thin}): gradient {i} ({} values): {e:.2e}", w.len());
+                    assert!(w.iter().any(|x| *x != 0.0), "config {k}: gradient {i} is zero: the case tests nothing");
+                    assert!(e <= 1e-4, "config {k} (thin: {use_thin}): gradient of parameter {i}: worst difference {e:e} of its largest value");
+                }
             }
         }
     }
@@ -425,13 +512,16 @@ mod tests {
         for (k, (config, b)) in configs().into_iter().enumerate() {
             let mut fast = Params::init(config, 5, &d).unwrap();
             let mut reference = fast.clone();
-            // The reference's lr. Adam divides by sqrt(v): an element whose gradient is
-            // near zero moves by O(lr) in a direction the rounding picks, so the
-            // weights can only be compared to a fraction of lr (the moments, below,
-            // carry the gradients' agreement without that normalisation).
+            // The reference's lr. Adam divides by sqrt(v̂) + eps (1e-8): where a gradient is
+            // zero up to rounding while sqrt(v̂) is still near eps (the first step of a weight
+            // whose gradient cancels by chance), the rounding picks how far that weight moves
+            // (up to lr a step). So every weight must agree to 0.2 lr, except one whose
+            // sqrt(v̂) was below 100 eps at some step, which must agree to lr (the moments,
+            // below, carry the gradients' agreement without that normalisation).
             let lr = 1e-4;
             let (mut adam_f, mut adam_r) = (Adam::new(&fast, lr), Adam::new(&reference, lr));
             let t2 = config.box_features();
+            let mut near_eps: Vec<Vec<bool>> = adam_r.m.iter().map(|m| vec![false; m.len()]).collect();
             for step in 0..6u64 {
                 let c = case(config, b, 10 + step);
                 let (boxes, s) = inputs(&c);
@@ -439,19 +529,28 @@ mod tests {
                 let (lb, pb) = train_step_burn(&mut reference, &mut adam_r, to_device(boxes, [b, 8], &d), to_device(s, [b, t2], &d), &c.labels).unwrap();
                 assert!(((lf - lb) / lb).abs() <= 1e-5, "config {k} step {step}: loss {lf} vs {lb}");
                 assert_eq!(pf, pb, "config {k} step {step}: predictions");
+                let bc2 = 1.0 - 0.999f64.powi(step as i32 + 1);
+                for (u, v) in near_eps.iter_mut().zip(&adam_r.v) {
+                    u.iter_mut().zip(v).for_each(|(u, v)| *u |= ((*v as f64 / bc2).sqrt()) < 100.0 * crate::train::adam::EPS);
+                }
             }
             assert_eq!(adam_f.step, adam_r.step);
-            let (mut worst, mut worst_m) = (0.0f32, 0.0f32);
+            let (mut worst, mut worst_m, mut exceptions) = (0.0f32, 0.0f32, 0usize);
             for (i, (a, r)) in fast.tensors.iter().zip(&reference.tensors).enumerate() {
                 let dm = rel(&adam_f.m[i], &adam_r.m[i]).max(rel(&adam_f.v[i], &adam_r.v[i]));
                 worst_m = worst_m.max(dm);
                 assert!(dm <= 1e-5, "config {k}: moments of parameter {i}: {dm:e}");
                 let (a, r) = (host(a.clone()), host(r.clone()));
-                let dw = a.iter().zip(&r).fold(0.0f32, |m, (x, y)| m.max((x - y).abs()));
-                worst = worst.max(dw);
-                assert!(dw <= 0.2 * lr as f32, "config {k}: parameter {i} differs by {dw:e} after 6 steps");
+                for (e, ((x, y), sensitive)) in a.iter().zip(&r).zip(&near_eps[i]).enumerate() {
+                    let dw = (x - y).abs();
+                    worst = worst.max(dw);
+                    if dw > 0.2 * lr as f32 {
+                        assert!(*sensitive && dw <= lr as f32, "config {k}: parameter {i}[{e}] differs by {dw:e} after 6 steps (sqrt(v̂) near eps: {sensitive})");
+                        exceptions += 1;
+                    }
+                }
             }
-            eprintln!("config {k}: Adam's moments within {worst_m:.2e} (relative), weights within {worst:.2e}");
+            eprintln!("config {k}: Adam's moments within {worst_m:.2e} (relative), weights within {worst:.2e} ({exceptions} beyond 0.2 lr, each with sqrt(v̂) near eps)");
         }
     }
 

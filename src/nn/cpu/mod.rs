@@ -15,6 +15,7 @@ pub mod isa;
 pub mod math;
 pub mod norm;
 pub mod strided;
+pub mod thin;
 
 pub use isa::{avx2, avx512};
 
