@@ -125,5 +125,37 @@ fn machine(c: &mut Criterion) {
     g.finish();
 }
 
-criterion_group!(benches, bench, machine);
+/// The thin-batch kernels of `nn::cpu::thin` alone on the released trunk's widest layer
+/// (`[32, 8192] x [8192, 1024]`), in flops: the forward, and the backward (dX of the box half,
+/// dW, and Adam's update of the weight through the kernel's callback), beside the `gemm`
+/// crate's forward on the same shapes.
+fn layers(c: &mut Criterion) {
+    use lastmeter::nn::cpu::{adam::adam_apply, strided, thin};
+    if !thin::available() {
+        return;
+    }
+    let (m, k, n) = (B, 8192, 1024);
+    let x: Vec<f32> = (0..m * k).map(|i| ((i * 7919) % 1000) as f32 * 1e-3 - 0.5).collect();
+    let dy: Vec<f32> = (0..m * n).map(|i| ((i * 104_729) % 1000) as f32 * 1e-6 - 5e-4).collect();
+    let mut w: Vec<f32> = (0..k * n).map(|i| ((i * 15_485_863) % 1000) as f32 * 1e-5 - 5e-3).collect();
+    let (mut wm, mut wv) = (vec![0f32; k * n], vec![0f32; k * n]);
+    let bias = vec![0.1f32; n];
+    let mut y = vec![0f32; m * n];
+    let mut dxt = vec![0f32; k / 2 * m];
+    let consts = lastmeter::train::adam::adam_consts(1e-4, 1);
+    let mut g = c.benchmark_group("layer_32x8192x1024");
+    g.sample_size(20);
+    g.throughput(Throughput::Elements((2 * m * k * n) as u64));
+    g.bench_function("thin_forward", |b| b.iter(|| thin::forward(&x, m, &w, k, n, &bias, &mut y)));
+    g.bench_function("gemm_crate_forward", |b| {
+        b.iter(|| strided::matmul(m, n, k, strided::Mat::rows(&x, k), strided::Mat::rows(&w, n), &mut y, n, false, true))
+    });
+    g.throughput(Throughput::Elements((2 * m * k * n + 2 * m * (k / 2) * n) as u64));
+    g.bench_function("thin_backward_with_adam", |b| {
+        b.iter(|| thin::backward(&x, &dy, m, k, n, &mut w, [&mut wm, &mut wv], &mut dxt, k / 2, |w, g, [mm, vv]| adam_apply(w, g, mm, vv, consts)))
+    });
+    g.finish();
+}
+
+criterion_group!(benches, bench, machine, layers);
 criterion_main!(benches);

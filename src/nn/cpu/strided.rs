@@ -1,5 +1,6 @@
 //! The GEMM for operands read through strides: the `gemm` crate (the one under burn-flex's matmul;
-//! AVX2+FMA or AVX-512 picked at run time). Training's host step multiplies by transposes
+//! AVX2+FMA or AVX-512 picked at run time), the training step's products where the CPU lacks
+//! the AVX2 + FMA of [`super::thin`] (and the score matrices). Training's host step multiplies by transposes
 //! (`dX = dY Wᵀ`, `dW = Xᵀ dY`) of weights that change every step: read through swapped strides
 //! they are never copied, where [`super::gemm`] (inference) packs each weight once into its
 //! micro-kernel's panels and pays that back over every later product with the same weight. Two

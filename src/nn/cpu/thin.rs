@@ -243,7 +243,15 @@ pub fn backward<const A: usize>(
                 if i0 < dx_rows {
                     dx_rows_avx2(w_rows, dy, m, n, { dp }.0.add(i0 * m), dx_rows.min(i1) - i0);
                 }
-                grad_rows_avx2(x, &dyp, dy, m, k, n, i0, i1, &mut g[..len], &mut xb);
+                // The next block's rows of w and aux come from memory meanwhile (Adam is bound by
+                // their traffic, the gradient by the FMAs: prefetched, the two overlap).
+                let next = (i1 < k).then(|| {
+                    let len = (((b + 2) * rows).min(k) - i1) * n;
+                    let mut p = vec![(wp.0.add(i1 * n).cast_const(), len)];
+                    p.extend(ap.iter().map(|a| (a.0.add(i1 * n).cast_const(), len)));
+                    p
+                });
+                grad_rows_avx2(x, &dyp, dy, m, k, n, i0, i1, &mut g[..len], &mut xb, next.as_deref().unwrap_or(&[]));
                 let aux_rows: [&mut [f32]; A] = std::array::from_fn(|a| std::slice::from_raw_parts_mut({ ap[a] }.0.add(i0 * n), len));
                 update(w_rows, &g[..len], aux_rows);
             }
@@ -365,12 +373,34 @@ fn pack_columns(dy: &[f32], m: usize, n: usize) -> Vec<f32> {
 /// four columns of `x` at a time, `[m, 4]`.
 #[target_feature(enable = "avx2,fma")]
 #[allow(clippy::too_many_arguments)]
-unsafe fn grad_rows_avx2(x: &[f32], dyp: &[f32], dy: &[f32], m: usize, k: usize, n: usize, i0: usize, i1: usize, g: &mut [f32], xb: &mut [f32]) {
+unsafe fn grad_rows_avx2(
+    x: &[f32],
+    dyp: &[f32],
+    dy: &[f32],
+    m: usize,
+    k: usize,
+    n: usize,
+    i0: usize,
+    i1: usize,
+    g: &mut [f32],
+    xb: &mut [f32],
+    prefetch: &[(*const f32, usize)],
+) {
     // SAFETY: the caller's contract: every offset is inside its operand, the CPU has AVX2 + FMA.
     unsafe {
         let (dyp, dy, g) = (dyp.as_ptr(), dy.as_ptr(), g.as_mut_ptr());
+        // The prefetches spread over the block's row groups: one burst would overflow the
+        // core's outstanding misses.
+        let groups = (i1 - i0).div_ceil(4).max(1);
         let mut i = i0;
         while i < i1 {
+            let q = (i - i0) / 4;
+            for &(p, len) in prefetch {
+                let (a, b) = (len * q / groups, len * (q + 1) / groups);
+                for off in (a..b).step_by(16) {
+                    std::arch::x86_64::_mm_prefetch::<{ std::arch::x86_64::_MM_HINT_T1 }>(p.add(off).cast());
+                }
+            }
             let ri = (i1 - i).min(4);
             for r in 0..m {
                 for a in 0..ri {
