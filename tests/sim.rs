@@ -329,6 +329,8 @@ fn experiment_runs_resumes_and_refuses_changed_settings() {
             "1".into(),
             "--perturb".into(),
             "light=0.5".into(),
+            "--probe-deg".into(),
+            "7".into(),
         ]
     };
     let run = |a: Vec<String>| lastmeter(&a.iter().map(String::as_str).collect::<Vec<_>>());
@@ -340,10 +342,10 @@ fn experiment_runs_resumes_and_refuses_changed_settings() {
     let expected = ["expert", "bc", "bc+light=0.5", "bc-no-aux", "bc-no-aux+light=0.5", "dagger-1", "dagger-1+light=0.5", "dagger-1-no-aux", "dagger-1-no-aux+light=0.5"];
     assert_eq!(rows, expected, "{stdout}");
     let report = std::fs::read_to_string(out.join("report.md")).unwrap();
-    for part in ["## Results", "| expert | expert | default |", "## Training", "## Failures", "## Stages", "## Settings"] {
+    for part in ["## Results", "| expert | expert | default |", "## Training", "## Failures", "## Heading at the goal", "| expert | `++...........--` |", "| dagger-1 | `", "## Stages", "## Settings"] {
         assert!(report.contains(part), "report.md lacks {part:?}:\n{report}");
     }
-    for f in ["train/curves.png", "rollouts/bc/paths.png", "report.json", "dagger/1/emb/goal.safetensors"] {
+    for f in ["train/curves.png", "rollouts/bc/paths.png", "report.json", "dagger/1/emb/goal.safetensors", "probes/bc/rollouts.json"] {
         assert!(out.join(f).is_file(), "{f}");
     }
     // The held-out trajectories are not trained on.

@@ -17,8 +17,11 @@
 //!    made: a pseudo-goal from the learner's own path would not match the expert's label) ->
 //!    `DIR/dagger/R/`, the decoder trained further on everything so far, rolled out again.
 //!
+//! 7. `probe:*`: each trained decoder's first action at the goal position turned -20°..20° (where
+//!    its heading decision lies against the expert's) -> `DIR/probes/NAME/`.
+//!
 //! Then `DIR/report.md` (the table, each stage's wall time, the machine, the settings, the
-//! failures and what they show), `DIR/report.json` (everything), the curves and path PNGs.
+//! failures and what they show, the heading probes), `DIR/report.json` (everything), the curves and path PNGs.
 //!
 //! A stage that finished with the same settings and inputs is skipped; one interrupted resumes
 //! (collection and extraction per trajectory, training from its state file). A stage recorded
@@ -106,6 +109,10 @@ pub struct ExperimentArgs {
     /// it (`off`: rows `NAME-no-aux`, the decoder alone decides when to stop), or both.
     #[arg(long, value_enum, default_value = "both")]
     pub aux_stop: AuxStopRows,
+    /// The heading probe of each trained decoder: its first action at the goal position turned
+    /// -D°..D° by 1° (0: no probe).
+    #[arg(long, default_value_t = 20, value_parser = clap::value_parser!(u32).range(0..=90))]
+    pub probe_deg: u32,
     /// Compute device.
     #[arg(long, default_value = "cpu")]
     pub device: String,
@@ -173,7 +180,10 @@ struct Experiment {
     rows: Vec<Row>,
     /// tau_CoM of the other scenes, once computed.
     taus: BTreeMap<PathBuf, f64>,
+    /// Each probed decoder's first actions at the goal position ([`Experiment::heading_probe`]).
+    probes: Vec<(String, Vec<(i32, [usize; 3])>)>,
 }
+
 
 impl Experiment {
     fn save(&self) -> Result<()> {
@@ -441,6 +451,46 @@ impl Experiment {
         Ok(())
     }
 
+    /// The decoder's first action (no auxiliary stop) with the robot at the goal position,
+    /// turned each heading of -D°..D° by 1° (`--probe-deg`), in the training scene: where its heading decision
+    /// lies, against the expert's (a turn beyond its 0.1 rad tolerance, ±5.7°). `DIR/probes/NAME/`.
+    fn heading_probe(&mut self, label: &str, checkpoint: &Path) -> Result<()> {
+        let d = self.args.probe_deg as i32;
+        if d == 0 {
+            return Ok(());
+        }
+        let weights = self.policy_dir(label, checkpoint)?;
+        let mut config = PolicyConfig::default();
+        config.aux_stop.enabled = false;
+        let driver = Driver::Policy { weights, perception: self.perception(), config };
+        let starts = (-d..=d).map(|h| format!("0:0:{h}")).collect::<Vec<_>>().join(";");
+        let key = json!({"decoder": tree_identity(checkpoint)?, "scene": self.scene_id, "perception": self.perception().name(), "starts": starts});
+        let dir = self.out.join("probes").join(label);
+        let scene = self.scene.clone();
+        let result = self.stage(&format!("probe:{label}"), key, |x| {
+            let opts = rollout::RolloutOptions {
+                scene: scene.path.clone(),
+                out: dir.clone(),
+                driver,
+                starts: rollout::parse_starts(&starts)?,
+                max_steps: 1,
+                tau_com: Some(x.tau(&scene)?),
+                dataset: None,
+                perturb: Perturbation::default(),
+                seed: x.args.recipe.seed,
+                collisions: false,
+                progress: x.progress,
+                force: true,
+            };
+            rollout::rollout(&opts, &x.device)?;
+            let first: Vec<Value> = read_episodes(&dir)?.iter().map(|e| json!([e.start.heading_deg.round() as i32, e.actions.first().copied().unwrap_or([1, 1, 1])])).collect();
+            Ok(json!({"first_actions": first}))
+        })?;
+        let first: Vec<(i32, [usize; 3])> = serde_json::from_value(result["first_actions"].clone()).map_err(|e| Error::Input(format!("{}: probe:{label}: {e}", self.out.join("manifest.json").display())))?;
+        self.probes.push((label.to_string(), first));
+        Ok(())
+    }
+
     /// DAgger's collection: the learned policy from the training split's starts; every state
     /// it visits, with the expert's action, as a one-step trajectory of `DIR/dagger/R/data`.
     fn dagger_collect(&mut self, round: usize, checkpoint: &Path) -> Result<Value> {
@@ -520,6 +570,7 @@ impl Experiment {
         }
         let mut checkpoint = PathBuf::from(bc["checkpoint"].as_str().expect("checkpoint"));
         self.learned_rows("bc", &checkpoint, true)?;
+        self.heading_probe("bc", &checkpoint)?;
 
         let mut trainings = vec![json!({"name": "bc", "result": bc})];
         let mut datasets = vec![split.join("train")];
@@ -540,6 +591,7 @@ impl Experiment {
             checkpoint = PathBuf::from(r["checkpoint"].as_str().expect("checkpoint"));
             trainings.push(json!({"name": format!("dagger-{round}"), "result": r, "visited": visited}));
             self.learned_rows(&format!("dagger-{round}"), &checkpoint, round == a.dagger)?;
+            self.heading_probe(&format!("dagger-{round}"), &checkpoint)?;
         }
         let report = self.report(&trainings, started.elapsed().as_secs_f64())?;
         Ok(report)
@@ -609,10 +661,10 @@ impl Experiment {
         }
         md.push_str("\nLearning curves: `train/curves.png`, `dagger/R/train/curves.png`.\n\n## Failures\n\n");
         for r in self.rows.iter().filter(|r| r.driver == "learned") {
-            let text = std::fs::read_to_string(Path::new(&r.dir).join("rollouts.json")).map_err(|e| Error::io(&r.dir, e))?;
-            let v: Value = serde_json::from_str(&text).map_err(|e| Error::Json { path: PathBuf::from(&r.dir).join("rollouts.json"), source: e })?;
-            let eps: Vec<EpisodeResult> = serde_json::from_value(v["per_start"].clone()).unwrap_or_default();
-            md.push_str(&failures(&r.name, &eps));
+            md.push_str(&failures(&r.name, &read_episodes(Path::new(&r.dir))?));
+        }
+        if !self.probes.is_empty() {
+            md.push_str(&heading_section(&self.probes));
         }
         md.push_str("\n## Stages\n\n| stage | wall time |\n|---|---|\n");
         for s in &stages {
@@ -631,6 +683,51 @@ impl Experiment {
         write_atomic(&self.out.join("report.json"), serde_json::to_string_pretty(&report).expect("json").as_bytes())?;
         Ok(json!({"report": self.out.join("report.md").display().to_string(), "rows": self.rows.iter().map(|r| json!({"row": r.name, "translation": r.totals["translation_success_rate"], "edge": r.totals["edge_alignment_rate"], "object": r.totals["object_alignment_rate"]})).collect::<Vec<_>>()}))
     }
+}
+
+/// The episodes of a rollout directory's `rollouts.json`.
+fn read_episodes(dir: &Path) -> Result<Vec<EpisodeResult>> {
+    let path = dir.join("rollouts.json");
+    let text = std::fs::read_to_string(&path).map_err(|e| Error::io(&path, e))?;
+    let v: Value = serde_json::from_str(&text).map_err(|e| Error::Json { path: path.clone(), source: e })?;
+    serde_json::from_value(v["per_start"].clone()).map_err(|e| Error::Input(format!("{}: per_start: {e}", path.display())))
+}
+
+/// The expert's turn at the goal position turned `heading_deg` (class 0 turns clockwise).
+fn expert_turn(heading_deg: i32) -> usize {
+    let e = f64::from(heading_deg).to_radians();
+    if e > expert::TOLERANCE {
+        0
+    } else if e < -expert::TOLERANCE {
+        2
+    } else {
+        1
+    }
+}
+
+/// The report's "Heading at the goal" section: per probed decoder, its first turn at each
+/// heading as one character, and where it differs from the expert's.
+fn heading_section(probes: &[(String, Vec<(i32, [usize; 3])>)]) -> String {
+    let d = probes.first().and_then(|(_, f)| f.last()).map_or(0, |(h, _)| *h);
+    let mut md = format!(
+        "\n## Heading at the goal\n\nThe decoder's first action (no auxiliary stop) with the robot at the goal position, turned \
+         -{d}°..{d}° by 1° (left to right): `+` a turn counter-clockwise, `-` clockwise, `.` none, in capitals \
+         (`P`, `M`, `o`) when it also moves. The expert turns beyond its 0.1 rad tolerance (±5.7°), towards 0.\n\n\
+         | decoder | -{d}° … +{d}° | turns unlike the expert at | moves at |\n|---|---|---|---|\n"
+    );
+    let expert: String = (-d..=d).map(|h| ['-', '.', '+'][expert_turn(h)]).collect();
+    md.push_str(&format!("| expert | `{expert}` | - | - |\n"));
+    for (name, first) in probes {
+        let sym: String = first.iter().map(|(_, a)| if a[0] != 1 || a[1] != 1 { ['M', 'o', 'P'][a[2].min(2)] } else { ['-', '.', '+'][a[2].min(2)] }).collect();
+        let list = |f: &dyn Fn(&(i32, [usize; 3])) -> bool| {
+            let v: Vec<String> = first.iter().filter(|p| f(p)).map(|(h, _)| format!("{h}°")).collect();
+            if v.is_empty() { "-".to_string() } else { v.join(", ") }
+        };
+        let unlike = list(&|(h, a)| a[2] != expert_turn(*h));
+        let moves = list(&|(_, a)| a[0] != 1 || a[1] != 1);
+        md.push_str(&format!("| {name} | `{sym}` | {unlike} | {moves} |\n"));
+    }
+    md
 }
 
 /// The failures of a row, grouped by cause, with the final yaw errors of the episodes that
@@ -677,6 +774,7 @@ struct SettingsView {
     max_steps: usize,
     collisions: bool,
     aux_stop: AuxStopRows,
+    probe_deg: u32,
     device: String,
     threads: Option<usize>,
     command: Vec<String>,
@@ -705,6 +803,7 @@ impl SettingsView {
             max_steps: a.max_steps,
             collisions: !a.no_collisions,
             aux_stop: a.aux_stop,
+            probe_deg: a.probe_deg,
             device: a.device.clone(),
             threads: a.threads,
             command: std::env::args().collect(),
@@ -828,6 +927,7 @@ pub fn run(args: ExperimentArgs) -> Result<Value> {
         weights_id: Value::Object(weights_id),
         rows: Vec::new(),
         taus: BTreeMap::new(),
+        probes: Vec::new(),
     };
     x.run()
 }
