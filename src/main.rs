@@ -180,6 +180,27 @@ enum Command {
         #[command(flatten)]
         policy: PolicyArgs,
     },
+    /// The four views of Spot captures (docs/SPOT.md), stitched as the reference does and written
+    /// as 0..3.jpg: one capture (--cameras DIR --out DIR) or every capture of a dataset recorded
+    /// on the robot (--dataset DIR), one JSON line.
+    Views {
+        /// One capture directory (the five cameras).
+        #[arg(long, conflicts_with = "dataset", required_unless_present = "dataset", requires = "out")]
+        cameras: Option<PathBuf>,
+        /// Where the capture's views go.
+        #[arg(long, conflicts_with = "dataset")]
+        out: Option<PathBuf>,
+        /// A dataset recorded by tools/spot_collect.py: Goal_Images/cameras/ and NNN/SS/cameras/,
+        /// each capture's views written beside it; captures already done are skipped.
+        #[arg(long)]
+        dataset: Option<PathBuf>,
+        /// JPEG quality, 1..100 (75: what the reference's collector writes).
+        #[arg(long, default_value_t = lastmeter::pipeline::stitch::VIEW_JPEG_QUALITY, value_parser = clap::value_parser!(u8).range(1..=100))]
+        quality: u8,
+        /// Replace views already written.
+        #[arg(long)]
+        force: bool,
+    },
     /// Serve the policy as JSON lines on stdin/stdout (set_goal, step, reset, shutdown; docs/DEPLOY.md).
     Serve {
         /// Weights directory.
@@ -461,6 +482,23 @@ fn run(cli: Cli) -> lastmeter::Result<()> {
             let p = timings.time("load_models", || Policy::load(&weights, &device, policy.config()))?;
             let json = one_step(p, timings, Some(&goal), Some(&current), &prompt, previous, cameras, debug_dir)?;
             println!("{json}");
+            Ok(())
+        }
+        Command::Views { cameras, out, dataset, quality, force } => {
+            use lastmeter::pipeline::stitch;
+            let t = std::time::Instant::now();
+            let (written, skipped) = match (cameras, out, dataset) {
+                (Some(c), Some(o), None) => {
+                    stitch::write_capture_views(&c, &o, quality, force)?;
+                    (1, 0)
+                }
+                (None, None, Some(d)) => {
+                    let r = stitch::write_dataset_views(&d, quality, force)?;
+                    (r.written, r.skipped)
+                }
+                _ => return Err(lastmeter::Error::Input("views: --cameras DIR --out DIR, or --dataset DIR".into())),
+            };
+            println!("{}", serde_json::json!({"written": written, "skipped": skipped, "ms": t.elapsed().as_secs_f64() * 1e3}));
             Ok(())
         }
         Command::Serve { weights, policy } => {

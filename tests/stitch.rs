@@ -4,7 +4,7 @@
 
 use std::path::Path;
 
-use image::RgbImage;
+use image::{GenericImageView, RgbImage};
 
 use crate::common;
 
@@ -194,4 +194,47 @@ fn step_cli_takes_camera_captures() {
     let o = run(&views);
     let err = String::from_utf8_lossy(&o.stderr);
     assert!(!o.status.success() && err.contains("frontleft_fisheye_image.json") && err.lines().count() == 1, "{err}");
+}
+
+/// `lastmeter views` writes a capture's four views as the reference's 0..3.jpg (native sizes,
+/// the stitched front first), refuses to overwrite them without --force, and does every capture
+/// of a robot dataset, skipping those already done.
+#[test]
+fn views_cli_writes_capture_and_dataset_views() {
+    let tmp = common::tempdir();
+    let cap = capture(tmp.path());
+    let run = |args: &[&std::ffi::OsStr]| std::process::Command::new(env!("CARGO_BIN_EXE_lastmeter")).arg("views").args(args).output().unwrap();
+    let out = tmp.path().join("step");
+    let o = run(&["--cameras".as_ref(), cap.as_os_str(), "--out".as_ref(), out.as_os_str()]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let want = stitch::views_from_camera_dir(&cap).unwrap();
+    for (i, w) in want.iter().enumerate() {
+        let path = out.join(format!("{i}.jpg"));
+        assert_eq!(image::open(&path).unwrap().dimensions(), w.dimensions(), "view {i}");
+        // The stitched view itself, through JPEG at quality 75.
+        let want = lastmeter::pipeline::views::encode_jpeg(w, stitch::VIEW_JPEG_QUALITY, &path).unwrap();
+        assert!(std::fs::read(&path).unwrap() == want, "view {i}: not the stitched view's JPEG");
+    }
+    let o = run(&["--cameras".as_ref(), cap.as_os_str(), "--out".as_ref(), out.as_os_str()]);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success() && err.contains("0.jpg: already written") && err.lines().count() == 1, "{err}");
+    assert!(run(&["--cameras".as_ref(), cap.as_os_str(), "--out".as_ref(), out.as_os_str(), "--force".as_ref()]).status.success());
+
+    let ds = tmp.path().join("dataset");
+    for step in ["Goal_Images", "000/00", "000/01"] {
+        common::copy_dir(&cap, &ds.join(step).join("cameras"));
+    }
+    let o = run(&["--dataset".as_ref(), ds.as_os_str()]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let json: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert_eq!((json["written"].as_u64(), json["skipped"].as_u64()), (Some(3), Some(0)), "{json}");
+    assert!(ds.join("000/01/3.jpg").is_file() && ds.join("Goal_Images/0.jpg").is_file());
+    let o = run(&["--dataset".as_ref(), ds.as_os_str()]);
+    let json: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert_eq!((json["written"].as_u64(), json["skipped"].as_u64()), (Some(0), Some(3)), "{json}");
+    // A broken capture is one line naming it.
+    std::fs::remove_file(ds.join("000/01/cameras").join(format!("{FRONT_RIGHT}.json"))).unwrap();
+    let o = run(&["--dataset".as_ref(), ds.as_os_str(), "--force".as_ref()]);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success() && err.contains("000/01/cameras") && err.lines().count() == 1, "{err}");
 }

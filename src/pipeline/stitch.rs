@@ -606,6 +606,63 @@ pub fn views_from_camera_dir(dir: &Path) -> Result<Vec<RgbImage>> {
     reference_views(&front_left, &front_right, &side(LEFT)?, &side(BACK)?, &side(RIGHT)?)
 }
 
+/// JPEG quality of views written by [`write_capture_views`]: Pillow's default, what the
+/// reference's collector gets from `image.save(path)`.
+pub const VIEW_JPEG_QUALITY: u8 = 75;
+
+/// The four views of a capture directory ([`views_from_camera_dir`]) as `out/0.jpg`..`3.jpg`
+/// at their native sizes, each written to a temporary name and renamed: the reference's
+/// collection layout, which `lastmeter extract` reads. An existing view is an error unless
+/// `force`; `out` is created and may hold other files (the capture itself).
+pub fn write_capture_views(cameras: &Path, out: &Path, quality: u8, force: bool) -> Result<()> {
+    let paths: Vec<PathBuf> = (0..4).map(|i| out.join(format!("{i}.jpg"))).collect();
+    if !force && let Some(p) = paths.iter().find(|p| p.exists()) {
+        return Err(Error::Input(format!("{}: already written (--force replaces it)", p.display())));
+    }
+    let views = views_from_camera_dir(cameras)?;
+    std::fs::create_dir_all(out).map_err(|e| Error::io(out, e))?;
+    for (view, path) in views.iter().zip(&paths) {
+        crate::output::write_atomic(path, &crate::pipeline::views::encode_jpeg(view, quality, path)?)?;
+    }
+    Ok(())
+}
+
+/// What [`write_dataset_views`] did.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct DatasetViews {
+    /// Captures whose views were written.
+    pub written: usize,
+    /// Captures that already held their four views.
+    pub skipped: usize,
+}
+
+/// The captures of a dataset recorded on the robot (`tools/spot_collect.py`):
+/// `DATASET/Goal_Images/cameras/` and every `DATASET/NNN/SS/cameras/` (digits), each capture's
+/// views written beside it ([`write_capture_views`]), in parallel. A capture directory that
+/// already holds its four views is skipped unless `force`, so an interrupted run resumes; the
+/// first bad capture is the error, naming its directory.
+pub fn write_dataset_views(dataset: &Path, quality: u8, force: bool) -> Result<DatasetViews> {
+    use rayon::prelude::*;
+    let digits = |p: &Path| p.file_name().and_then(|n| n.to_str()).is_some_and(|n| !n.is_empty() && n.bytes().all(|b| b.is_ascii_digit()));
+    let subdirs = |dir: &Path| -> Result<Vec<PathBuf>> {
+        let mut v: Vec<PathBuf> = std::fs::read_dir(dir).map_err(|e| Error::io(dir, e))?.filter_map(|e| e.ok().map(|e| e.path())).filter(|p| p.is_dir() && digits(p)).collect();
+        v.sort();
+        Ok(v)
+    };
+    let goal = dataset.join("Goal_Images");
+    if !goal.join("cameras").is_dir() {
+        return Err(Error::Input(format!("{}: no Goal_Images/cameras/ (a dataset recorded on the robot holds the goal capture there)", dataset.display())));
+    }
+    let mut steps = vec![goal];
+    for t in subdirs(dataset)? {
+        steps.extend(subdirs(&t)?.into_iter().filter(|s| s.join("cameras").is_dir()));
+    }
+    let done = |dir: &Path| (0..4).all(|i| dir.join(format!("{i}.jpg")).is_file());
+    let todo: Vec<&PathBuf> = steps.iter().filter(|d| force || !done(d)).collect();
+    todo.par_iter().try_for_each(|dir| write_capture_views(&dir.join("cameras"), dir, quality, true))?;
+    Ok(DatasetViews { written: todo.len(), skipped: steps.len() - todo.len() })
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
