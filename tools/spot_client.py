@@ -47,16 +47,31 @@ prints one line per step and, as the last line of stdout, one JSON object
 {"outcome": "succeeded" | "timed_out" | "error", "steps": n, "elapsed_s": ..., ...}.
 Exit status 0 on success, 2 on timeout, 1 on error.
 
-On a robot, `SpotCamera` and `SpotRobot` (which need the Spot SDK, `bosdyn-client`)
-take the places of `ReplayCamera` and `LoggingRobot` in `run_episode`.
+On a robot (the Spot SDK: tools/requirements-spot.txt, tools/install-spot-venv.sh),
+`--robot HOST` takes the place of `--replay`: `SpotSession` connects and sets the robot up
+(login, time sync, e-stop, lease, power on, stand), `SpotCamera` sends Spot's five raw
+cameras as a capture directory (`{"cmd": "step", "cameras": DIR}`; the server stitches the
+front view), `SpotRobot` executes each action and waits until the body has settled:
+
+    ~/.venvs/lastmeter-spot/bin/python tools/spot_client.py --lastmeter BIN --weights weights \\
+        --goal DATASET/Goal_Images --prompt chair --robot HOST [--user U --password P]
+
+Credentials come from --user/--password or BOSDYN_CLIENT_USERNAME/BOSDYN_CLIENT_PASSWORD.
+`--goal` is a directory of four views or a capture directory (the five cameras). An e-stop,
+a lost lease or a lost connection stops the robot and ends the episode with
+{"outcome": "error", "reason": "robot_stopped" | "connection_lost" | ..., "error": "..."}.
+docs/SPOT.md ("On a Spot") has the whole procedure.
 """
 
 import argparse
 import base64
 import collections
+import contextlib
 import json
+import logging
 import os
 import queue
+import shutil
 import subprocess
 import sys
 import threading
@@ -138,8 +153,9 @@ class LastmeterServer:
         with LastmeterServer("target/release/lastmeter", "weights") as server:
             server.request({"cmd": "set_goal", "views": "goal_dir", "prompt": "chair"})
 
-    The server's stderr is drained in the background (its last lines go into
-    the message when it dies), and echoed to ours with `echo_stderr`.
+    The server's stderr is drained in the background (when it dies, its last line
+    goes into the message and its tail into `ServerDied.stderr_tail`), and echoed to
+    ours with `echo_stderr`.
     """
 
     def __init__(self, binary, weights, device="cpu", extra_args=(), echo_stderr=False, stderr_lines=50):
@@ -186,8 +202,13 @@ class LastmeterServer:
         for thread in self._threads[1:]:
             thread.join(timeout=1)  # let the last stderr lines arrive
         status = "is still running" if code is None else f"exited with status {code}"
+        # One line: the server's last stderr line says why (its `lastmeter: error: ...`); the
+        # whole tail stays on the exception.
         tail = self.stderr_tail()
-        return ServerDied(f"lastmeter serve {what} ({status})" + (f"; its stderr ends with:\n{tail}" if tail else ""))
+        last = tail.splitlines()[-1].strip() if tail else ""
+        died = ServerDied(f"lastmeter serve {what} ({status})" + (f": {last}" if last else ""))
+        died.stderr_tail = tail
+        return died
 
     def request(self, message, check=True, timeout=None):
         """Sends one request and returns its reply.
@@ -248,6 +269,13 @@ class LastmeterServer:
             except subprocess.TimeoutExpired:
                 self.process.kill()
                 self.process.wait()
+            for thread in self._threads:
+                thread.join(timeout=1)
+            for pipe in (self.process.stdout, self.process.stderr):
+                try:
+                    pipe.close()
+                except OSError:
+                    pass
         return self.process.returncode
 
     def __enter__(self):
@@ -261,12 +289,32 @@ class LastmeterServer:
 # Cameras and robots
 # ---------------------------------------------------------------------------
 
+CAPTURE_MARKER = "frontleft_fisheye_image.json"  # a capture directory of Spot's five cameras has it
+
+
+def is_capture_dir(path):
+    """Whether `path` is a capture directory (docs/SPOT.md) rather than four views."""
+    return isinstance(path, (str, os.PathLike)) and os.path.isfile(os.path.join(path, CAPTURE_MARKER))
+
+
+def observation_fields(views, send_base64=False):
+    """The request fields of an observation: {"cameras": DIR} for a capture directory, else
+    {"views": VIEWS}."""
+    if is_capture_dir(views):
+        return {"cameras": os.path.abspath(views)}
+    return {"views": encode_views(views, send_base64)}
+
+
 class Camera:
     """Gives the current observation."""
 
     def views(self):
         """4 views (front, right, back, left): file paths or PNG/JPEG bytes."""
         raise NotImplementedError
+
+    def request_fields(self, send_base64=False):
+        """The observation's fields in a `step` request."""
+        return observation_fields(self.views(), send_base64)
 
 
 class ReplayCamera(Camera):
@@ -316,29 +364,361 @@ class LoggingRobot(Robot):
         self._log("stand_still()")
 
 
-class SpotRobot(Robot):
-    """A Spot robot through the Spot SDK (`pip install bosdyn-client`).
+# ---------------------------------------------------------------------------
+# Spot (the Spot SDK, `bosdyn-client`: tools/requirements-spot.txt). The SDK is imported
+# only here and only when used, so the replay path above stays standard-library only.
+# ---------------------------------------------------------------------------
 
-    `robot` is a `bosdyn.client.Robot` that is authenticated, time-synced
-    (`robot.time_sync.wait_for_sync()`), holds the lease, is powered on and
-    standing: that setup belongs to the caller, as in the SDK's examples.
+class SpotError(RuntimeError):
+    """A problem with Spot or its setup, in one line (a user mistake never shows a traceback)."""
 
-    `move_by` sends a trajectory to the displaced pose, expressed in the odom
-    (or vision) frame, and blocks until the body has settled there;
-    `stand_still` commands zero velocity and waits, as the reference's `_stop`.
+    reason = "spot"
+
+
+class RobotStopped(SpotError):
+    """Spot stopped for a reason outside this program: an e-stop, the lease taken, power cut."""
+
+    reason = "robot_stopped"
+
+
+class ConnectionLost(SpotError):
+    """Spot does not answer."""
+
+    reason = "connection_lost"
+
+
+SPOT_CAMERAS = ("frontleft_fisheye_image", "frontright_fisheye_image",
+                "left_fisheye_image", "back_fisheye_image", "right_fisheye_image")
+FRONT_CAMERAS = SPOT_CAMERAS[:2]
+
+
+def require_sdk():
+    try:
+        import bosdyn.client  # noqa: F401
+    except ImportError:
+        raise SpotError("the Spot SDK (bosdyn-client) is not installed here: make its venv with "
+                        "tools/install-spot-venv.sh and run this with that venv's python") from None
+
+
+def spot_credentials(user=None, password=None, environ=None):
+    """(user, password) from the arguments, else BOSDYN_CLIENT_USERNAME / BOSDYN_CLIENT_PASSWORD."""
+    environ = os.environ if environ is None else environ
+    user = user or environ.get("BOSDYN_CLIENT_USERNAME")
+    password = password or environ.get("BOSDYN_CLIENT_PASSWORD")
+    if not user or not password:
+        missing = " and ".join(n for n, v in (("a user", user), ("a password", password)) if not v)
+        raise SpotError(f"Spot credentials: {missing} missing; pass --user and --password, or set "
+                        "BOSDYN_CLIENT_USERNAME and BOSDYN_CLIENT_PASSWORD")
+    return user, password
+
+
+def sdk_error(e, what):
+    """A SpotError (one line) for an SDK exception raised while doing `what`."""
+    from bosdyn.client import exceptions as x
+    from bosdyn.client.lease import LeaseResponseError, NoSuchLease, LeaseNotOwnedByWallet
+
+    name = type(e).__name__
+    if isinstance(e, (x.UnauthenticatedError, x.PermissionDeniedError)):
+        return SpotError(f"{what}: Spot refused this user ({name}); log in again")
+    if isinstance(e, (x.InvalidClientCertificateError, x.NonexistentAuthorityError)):
+        return ConnectionLost(f"{what}: the TLS connection to Spot failed ({name}); check --cert and the robot's address")
+    if isinstance(e, x.RpcError):
+        return ConnectionLost(f"{what}: lost the connection to Spot ({name})")
+    if isinstance(e, (x.LeaseUseError, LeaseResponseError, NoSuchLease, LeaseNotOwnedByWallet)):
+        return RobotStopped(f"{what}: this program no longer holds Spot's lease ({name}); another client took it")
+    if isinstance(e, x.ResponseError):
+        message = getattr(e, "error_message", "") or ""
+        return SpotError(f"{what}: Spot refused ({name}{': ' + message if message else ''})")
+    return SpotError(f"{what}: {name}: {e}")
+
+
+@contextlib.contextmanager
+def spot_call(what):
+    """Turns the SDK's exceptions into one-line SpotErrors naming `what` was being done."""
+    from bosdyn.client.exceptions import Error as SdkError
+    from bosdyn.client.lease import Error as LeaseError
+
+    try:
+        yield
+    except SpotError:
+        raise
+    except (SdkError, LeaseError) as e:
+        raise sdk_error(e, what) from None
+
+
+class _OneLine(logging.Handler):
+    """The SDK's warnings as one line each on stderr, without tracebacks, each at most once
+    (its keep-alive threads repeat the same error every period once the robot is gone)."""
+
+    def __init__(self, stream=None):
+        super().__init__(logging.WARNING)
+        self._seen = set()
+        self._stream = stream
+
+    def emit(self, record):
+        text = record.getMessage().strip().splitlines()
+        line = f"spot sdk: {record.name}: {text[0] if text else record.levelname}"
+        if line not in self._seen:
+            self._seen.add(line)
+            print(line, file=self._stream or sys.stderr, flush=True)
+
+
+def quiet_sdk_logging(verbose=False, name="bosdyn"):
+    """The SDK's log (logger `name`) through `_OneLine`."""
+    logger = logging.getLogger(name)
+    if not any(isinstance(h, _OneLine) for h in logger.handlers):
+        logger.addHandler(_OneLine())
+    logger.setLevel(logging.INFO if verbose else logging.WARNING)
+    logger.propagate = False
+
+
+def _estop_description(state_client, timeout):
+    """Why Spot cannot move, from its state: the e-stops that stop it, or motor power off; None if neither."""
+    from bosdyn.api import robot_state_pb2
+
+    state = state_client.get_robot_state(timeout=timeout)
+    stops = [f"{e.name}{' (' + e.state_description + ')' if e.state_description else ''}"
+             for e in state.estop_states if e.state == robot_state_pb2.EStopState.STATE_ESTOPPED]
+    if stops:
+        return "Spot is e-stopped by " + ", ".join(stops)
+    if state.power_state.motor_power_state != robot_state_pb2.PowerState.STATE_ON:
+        return "Spot's motor power is off"
+    return None
+
+
+class SpotSession:
+    """What a program sets up before it moves Spot, undone in reverse by `close()`.
+
+    `open()`: connect (TLS to `host`, the SDK's robot certificate unless `cert`; `port` only for
+    a non-standard one such as the fake Spot's), log in, time sync, the software e-stop, the
+    body lease, motor power on and stand.
+
+    - E-stop: by default an operator's e-stop must be configured and released (the tablet or an
+      e-stop program). `own_estop=True` makes this program the e-stop instead: it replaces the
+      robot's e-stop configuration with one endpoint of its own (possible only while motor power
+      is off) and checks in from a thread; if this program dies or loses the robot, the robot
+      stops after `estop_timeout_s`.
+    - Lease: acquired, and kept alive from a thread; `take_lease=True` takes it from whoever
+      holds it (the tablet), as the reference's scripts do.
+    - Power: on and stand at open; at close the robot stands still, then sits and powers off
+      when this session powered it on or owns the e-stop (whose endpoint stops checking in),
+      unless `stay_powered`.
     """
 
-    def __init__(self, robot, frame="odom", move_timeout_s=10.0, still_s=1.0, poll_s=0.1):
+    def __init__(self, host, username, password, port=None, cert=None, client_name="lastmeter",
+                 own_estop=False, estop_timeout_s=9.0, take_lease=False, stay_powered=False,
+                 rpc_timeout_s=10.0, power=True):
+        self.host, self._username, self._password = host, username, password
+        self._port, self._cert, self._client_name = port, cert, client_name
+        self._own_estop, self._estop_timeout_s = own_estop, estop_timeout_s
+        self._take_lease, self._stay_powered, self._power = take_lease, stay_powered, power
+        self.rpc_timeout_s = rpc_timeout_s
+        self.robot = None
+        self._estop_keepalive = None
+        self._estop_endpoint = None
+        self._lease_keepalive = None
+        self._powered_here = False
+        self._time_sync_started = False
+
+    def __enter__(self):
+        return self.open()
+
+    def __exit__(self, *exc):
+        self.close()
+
+    def client(self, client_class):
+        return self.robot.ensure_client(client_class.default_service_name)
+
+    def open(self):
+        require_sdk()
+        import bosdyn.client
+        from bosdyn.client.auth import InvalidLoginError
+        from bosdyn.client.exceptions import RpcError
+        from bosdyn.client.robot_state import RobotStateClient
+        from bosdyn.client.time_sync import TimedOutError as TimeSyncTimedOut
+
+        where = self.host + (f":{self._port}" if self._port else "")
+        if self._own_estop and self._stay_powered:
+            raise SpotError("--stay-powered with --own-estop: this program's e-stop endpoint stops checking in at "
+                            "the end, which would cut the motors of a standing robot")
+        try:
+            sdk = bosdyn.client.create_standard_sdk(self._client_name, cert_resource_glob=self._cert)
+        except IOError as e:
+            raise SpotError(f"the robot certificate {self._cert}: {e}") from None
+        self.robot = sdk.create_robot(self.host)
+        if self._port:
+            self.robot.update_secure_channel_port(int(self._port))
+        try:
+            self.robot.authenticate(self._username, self._password, timeout=self.rpc_timeout_s)
+        except InvalidLoginError:
+            raise SpotError(f"Spot at {where} refused the login of user {self._username!r}") from None
+        except RpcError as e:
+            raise ConnectionLost(f"cannot reach Spot at {where} ({type(e).__name__})") from None
+        try:
+            self._time_sync_started = True
+            try:
+                self.robot.time_sync.wait_for_sync(timeout_sec=self.rpc_timeout_s)
+            except TimeSyncTimedOut:
+                raise ConnectionLost(f"no time sync with Spot at {where} within {self.rpc_timeout_s} s") from None
+            state = self.client(RobotStateClient)
+            if self._own_estop:
+                self._register_estop()
+            elif self._power:
+                why = _estop_description(state, self.rpc_timeout_s)
+                if why and why.startswith("Spot is e-stopped"):
+                    raise SpotError(f"{why}: release the operator's e-stop, or pass --own-estop to make "
+                                    "this program the robot's e-stop")
+            self._take_or_acquire_lease()
+            if self._power:
+                self._power_on_and_stand()
+        except BaseException:
+            self.close()
+            raise
+        return self
+
+    def _register_estop(self):
+        from bosdyn.client.estop import EstopClient, EstopEndpoint, EstopKeepAlive, MotorsOnError
+
+        with spot_call("registering this program's e-stop endpoint"):
+            client = self.client(EstopClient)
+            endpoint = EstopEndpoint(client, name=self._client_name, estop_timeout=self._estop_timeout_s)
+            quiet_sdk_logging(logging.getLogger("bosdyn").level <= logging.INFO, name=self._client_name)  # its logger
+            try:
+                endpoint.force_simple_setup()
+            except MotorsOnError:
+                raise SpotError("--own-estop: Spot's motors are on, and its e-stop configuration can only be "
+                                "replaced with motor power off; power it off first") from None
+            self._estop_endpoint = endpoint
+            self._estop_keepalive = EstopKeepAlive(endpoint, rpc_timeout_seconds=min(self.rpc_timeout_s, self._estop_timeout_s))
+
+    def _take_or_acquire_lease(self):
+        from bosdyn.client.lease import LeaseClient, LeaseKeepAlive, ResourceAlreadyClaimedError
+
+        with spot_call("taking Spot's lease"):
+            client = self.client(LeaseClient)
+            if self._take_lease:
+                client.take(timeout=self.rpc_timeout_s)
+            else:
+                try:
+                    client.acquire(timeout=self.rpc_timeout_s)
+                except ResourceAlreadyClaimedError as e:
+                    owner = e.response.lease_owner
+                    who = owner.client_name or owner.user_name or "another client"
+                    raise SpotError(f"Spot's lease is held by {who}: release it there (e.g. the tablet), "
+                                    "or pass --take-lease") from None
+            self._lease_keepalive = LeaseKeepAlive(client, must_acquire=False, return_at_exit=True)
+
+    def _power_on_and_stand(self):
+        from bosdyn.client.power import EstoppedError
+        from bosdyn.client.robot_command import RobotCommandClient, blocking_stand
+
+        with spot_call("powering Spot on"):
+            if not self.robot.is_powered_on(timeout=self.rpc_timeout_s):
+                try:
+                    self.robot.power_on(timeout_sec=30, update_frequency=10.0, timeout=self.rpc_timeout_s)
+                except EstoppedError:
+                    raise RobotStopped("Spot refused to power on: it is e-stopped") from None
+                self._powered_here = True
+        with spot_call("standing Spot up"):
+            blocking_stand(self.client(RobotCommandClient), timeout_sec=20, update_frequency=10.0)
+
+    def close(self):
+        """Stand still, power off if this session should, return the lease, release the e-stop.
+        Best effort: with the robot gone each step fails fast and is reported once."""
+        if self.robot is None:
+            return
+        from bosdyn.client.robot_command import RobotCommandClient, RobotCommandBuilder
+        from bosdyn.client.robot_state import RobotStateClient
+
+        def attempt(what, fn):
+            try:
+                with spot_call(what):
+                    fn()
+            except SpotError as e:
+                print(f"warning: {e}", file=sys.stderr)
+
+        robot, self.robot = self.robot, None
+        try:
+            commands = robot.ensure_client(RobotCommandClient.default_service_name)
+            state = robot.ensure_client(RobotStateClient.default_service_name)
+            moving_allowed = (self._power and self._time_sync_started and self._lease_keepalive is not None
+                              and robot.time_sync.has_established_time_sync)
+            powered = False
+            if moving_allowed:
+                try:
+                    powered = robot.is_powered_on(timeout=self.rpc_timeout_s)
+                except Exception:  # the robot is gone: nothing to stop from here
+                    print("warning: Spot does not answer; its last command ends by itself"
+                          + (", and this program's e-stop endpoint times out" if self._own_estop
+                             else "; stop it with the e-stop"), file=sys.stderr)
+            if powered:
+                zero = RobotCommandBuilder.synchro_velocity_command(v_x=0.0, v_y=0.0, v_rot=0.0)
+                attempt("stopping Spot", lambda: commands.robot_command(zero, end_time_secs=time.time() + 1.0,
+                                                                         timeout=self.rpc_timeout_s))
+                if (self._powered_here or self._own_estop) and not self._stay_powered:
+                    from bosdyn.client.power import safe_power_off
+
+                    attempt("sitting Spot down and powering it off",
+                            lambda: safe_power_off(commands, state, timeout_sec=20, update_frequency=10.0,
+                                                   timeout=self.rpc_timeout_s))
+        finally:
+            if self._lease_keepalive is not None:
+                self._lease_keepalive.shutdown()  # returns the lease (a warning if the robot is gone)
+                self._lease_keepalive = None
+            if self._estop_keepalive is not None:
+                self._estop_keepalive.shutdown()
+                self._estop_keepalive = None
+                attempt("releasing this program's e-stop endpoint",
+                        lambda: self._estop_endpoint.deregister(timeout=self.rpc_timeout_s))
+            if self._time_sync_started:
+                robot.time_sync.stop()
+            robot.shutdown()
+
+
+class SpotRobot(Robot):
+    """Executes actions on Spot (as the reference's `MotionController` and `_stop`).
+
+    `robot` is a `bosdyn.client.Robot` (or a `SpotSession`) that is authenticated, time-synced,
+    holds the lease, is powered on and standing: `SpotSession` does that setup.
+
+    `move_by` sends a trajectory to the displaced pose, expressed in the odom (or vision)
+    frame, and blocks until the body has settled there; `stand_still` commands zero velocity
+    and waits `still_s`. When Spot refuses or drops a command, the reason is looked up (an
+    e-stop, motor power off) and raised as `RobotStopped`; a lost connection raises
+    `ConnectionLost`.
+    """
+
+    def __init__(self, robot, frame="odom", move_timeout_s=10.0, still_s=1.0, poll_s=0.05, rpc_timeout_s=10.0):
+        require_sdk()
         from bosdyn.client.frame_helpers import ODOM_FRAME_NAME, VISION_FRAME_NAME
         from bosdyn.client.robot_command import RobotCommandClient
         from bosdyn.client.robot_state import RobotStateClient
 
+        robot = getattr(robot, "robot", robot)  # a SpotSession or a Robot
         self._frame = {"odom": ODOM_FRAME_NAME, "vision": VISION_FRAME_NAME}[frame]
         self._commands = robot.ensure_client(RobotCommandClient.default_service_name)
         self._state = robot.ensure_client(RobotStateClient.default_service_name)
         self._move_timeout_s = move_timeout_s
         self._still_s = still_s
         self._poll_s = poll_s
+        self._rpc = rpc_timeout_s
+
+    def _stopped(self, what, fallback):
+        """RobotStopped naming the e-stop / power state if that is why; else `fallback`."""
+        try:
+            why = _estop_description(self._state, self._rpc)
+        except Exception:  # the robot is gone too: the original error says more
+            why = None
+        return RobotStopped(f"{what}: {why}") if why else fallback
+
+    def _command(self, what, command, end_time_secs):
+        from bosdyn.client.exceptions import ResponseError
+
+        with spot_call(what):
+            try:
+                return self._commands.robot_command(command, end_time_secs=end_time_secs, timeout=self._rpc)
+            except ResponseError as e:
+                raise self._stopped(what, sdk_error(e, what)) from None
 
     def move_by(self, dx_m, dy_m, dyaw_rad):
         from bosdyn.api.basic_command_pb2 import RobotCommandFeedbackStatus
@@ -346,80 +726,160 @@ class SpotRobot(Robot):
         from bosdyn.client.frame_helpers import BODY_FRAME_NAME, get_se2_a_tform_b
         from bosdyn.client.robot_command import RobotCommandBuilder
 
-        transforms = self._state.get_robot_state().kinematic_state.transforms_snapshot
+        what = f"move_by({dx_m:+.2f} m, {dy_m:+.2f} m, {dyaw_rad:+.2f} rad)"
+        with spot_call(what):
+            transforms = self._state.get_robot_state(timeout=self._rpc).kinematic_state.transforms_snapshot
         frame_tform_body = get_se2_a_tform_b(transforms, self._frame, BODY_FRAME_NAME)
-        body_tform_goal = math_helpers.SE2Pose(x=dx_m, y=dy_m, angle=dyaw_rad)
-        frame_tform_goal = frame_tform_body * body_tform_goal
+        if frame_tform_body is None:
+            raise SpotError(f"{what}: Spot's state has no {self._frame} -> body transform")
+        frame_tform_goal = frame_tform_body * math_helpers.SE2Pose(x=dx_m, y=dy_m, angle=dyaw_rad)
         command = RobotCommandBuilder.synchro_se2_trajectory_point_command(
             goal_x=frame_tform_goal.x, goal_y=frame_tform_goal.y, goal_heading=frame_tform_goal.angle,
             frame_name=self._frame,
         )
         deadline = time.time() + self._move_timeout_s
-        command_id = self._commands.robot_command(command, end_time_secs=deadline)
+        command_id = self._command(what, command, deadline)
         while time.time() < deadline:
-            feedback = self._commands.robot_command_feedback(command_id)
+            with spot_call(what):
+                feedback = self._commands.robot_command_feedback(command_id, timeout=self._rpc)
             mobility = feedback.feedback.synchronized_feedback.mobility_command_feedback
             if mobility.status != RobotCommandFeedbackStatus.STATUS_PROCESSING:
-                raise RuntimeError(f"Spot did not execute move_by({dx_m}, {dy_m}, {dyaw_rad}): status {mobility.status}")
+                status = RobotCommandFeedbackStatus.Status.Name(mobility.status)
+                raise self._stopped(what, SpotError(f"{what}: Spot stopped executing it ({status})"))
             trajectory = mobility.se2_trajectory_feedback
             if (trajectory.status == trajectory.STATUS_AT_GOAL
                     and trajectory.body_movement_status == trajectory.BODY_STATUS_SETTLED):
                 return
             time.sleep(self._poll_s)
-        raise TimeoutError(f"Spot did not reach move_by({dx_m}, {dy_m}, {dyaw_rad}) within {self._move_timeout_s} s")
+        raise self._stopped(what, SpotError(f"{what}: not reached within {self._move_timeout_s} s"))
 
     def stand_still(self):
         from bosdyn.client.robot_command import RobotCommandBuilder
 
         command = RobotCommandBuilder.synchro_velocity_command(v_x=0.0, v_y=0.0, v_rot=0.0)
-        self._commands.robot_command(command, end_time_secs=time.time() + 2 * self._still_s)
+        self._command("stand_still()", command, time.time() + 2 * self._still_s)
         time.sleep(self._still_s)
 
 
-class SpotCamera(Camera):
-    """SKETCH, untested: the four views from Spot's body cameras (needs the Spot
-    SDK and Pillow). Adapt and check it on the robot before relying on it.
+def _pose_json(pose):
+    """A bosdyn.client.math_helpers.SE3Pose in the JSON form of docs/SPOT.md."""
+    return {"position": {"x": pose.x, "y": pose.y, "z": pose.z},
+            "rotation": {"w": pose.rot.w, "x": pose.rot.x, "y": pose.rot.y, "z": pose.rot.z}}
 
-    front = the two front fisheye cameras side by side, right (mounted upside
-    down, so turned 180 degrees), back, left. The front cameras are mounted
-    rotated (and cross: frontright looks to the left half); this sketch only
-    rotates them upright and places them side by side. A proper stitch projects
-    both through their camera models, as the SDK's `stitch_front_images` example
-    does. The server resizes every view to 640 x 480 (height x width).
+
+def write_capture(responses, directory):
+    """Writes image responses of Spot's five cameras as a capture directory (docs/SPOT.md,
+    "The five cameras in serve and step"): `<source>.jpg` for each, and for the front pair
+    `<source>.json`, the camera's model (intrinsics, body -> sensor, vision -> body from the
+    response's own transforms snapshot). JPEG bytes are written as Spot sends them; only RAW
+    images need Pillow. Returns `directory`."""
+    from bosdyn.api import image_pb2
+    from bosdyn.client.frame_helpers import BODY_FRAME_NAME, get_a_tform_b, get_vision_tform_body
+
+    by_name = {r.source.name: r for r in responses}
+    missing = [n for n in SPOT_CAMERAS if n not in by_name]
+    if missing:
+        raise SpotError(f"Spot's image service sent no image of {', '.join(missing)}")
+    os.makedirs(directory, exist_ok=True)
+    for name in SPOT_CAMERAS:
+        response = by_name[name]
+        if response.status != image_pb2.ImageResponse.STATUS_OK:
+            status = image_pb2.ImageResponse.Status.Name(response.status)
+            raise SpotError(f"camera {name}: Spot could not capture it ({status})")
+        shot, image = response.shot, response.shot.image
+        if image.format == image_pb2.Image.FORMAT_JPEG:
+            file_name, data = f"{name}.jpg", image.data
+        elif image.format == image_pb2.Image.FORMAT_RAW:
+            file_name, data = f"{name}.png", _raw_to_png(name, image)
+        else:
+            raise SpotError(f"camera {name}: image format {image_pb2.Image.Format.Name(image.format)} "
+                            "(expected JPEG or RAW)")
+        with open(os.path.join(directory, file_name), "wb") as f:
+            f.write(data)
+        if name not in FRONT_CAMERAS:
+            continue
+        source = response.source
+        if not source.HasField("pinhole"):
+            model = source.WhichOneof("camera_models") or "none"
+            raise SpotError(f"camera {name}: Spot reports no pinhole model (its model: {model}); "
+                            "the front stitch needs pinhole intrinsics")
+        body_T_sensor = get_a_tform_b(shot.transforms_snapshot, BODY_FRAME_NAME, shot.frame_name_image_sensor)
+        vision_T_body = get_vision_tform_body(shot.transforms_snapshot)
+        if body_T_sensor is None or vision_T_body is None:
+            raise SpotError(f"camera {name}: its transforms snapshot lacks body -> "
+                            f"{shot.frame_name_image_sensor!r} or vision -> body")
+        intrinsics = source.pinhole.intrinsics
+        model = {
+            "name": name,
+            "image": file_name,
+            "width": image.cols or source.cols,
+            "height": image.rows or source.rows,
+            "intrinsics": {"fx": intrinsics.focal_length.x, "fy": intrinsics.focal_length.y,
+                           "cx": intrinsics.principal_point.x, "cy": intrinsics.principal_point.y},
+            "body_T_image_sensor": _pose_json(body_T_sensor),
+            "vision_T_body": _pose_json(vision_T_body),
+        }
+        with open(os.path.join(directory, f"{name}.json"), "w") as f:
+            json.dump(model, f, indent=1)
+    return directory
+
+
+def _raw_to_png(name, image):
+    import io
+
+    from bosdyn.api import image_pb2
+    try:
+        from PIL import Image
+    except ImportError:
+        raise SpotError(f"camera {name}: Spot sent a RAW image; encoding it needs Pillow") from None
+    modes = {image_pb2.Image.PIXEL_FORMAT_RGB_U8: "RGB", image_pb2.Image.PIXEL_FORMAT_GREYSCALE_U8: "L"}
+    if image.pixel_format not in modes:
+        raise SpotError(f"camera {name}: RAW pixel format {image_pb2.Image.PixelFormat.Name(image.pixel_format)} "
+                        "(expected RGB_U8 or GREYSCALE_U8)")
+    out = io.BytesIO()
+    Image.frombytes(modes[image.pixel_format], (image.cols, image.rows), image.data).save(out, format="PNG")
+    return out.getvalue()
+
+
+class SpotCamera(Camera):
+    """Spot's five fisheye cameras, each observation a capture directory for `serve`
+    (`{"cameras": DIR}`); the server stitches the front pair as the reference does, and orders
+    the views as the reference's `ImageFetcher.get_four_images` (docs/SPOT.md).
+
+    Captures go to `directory/capture_NNNN/`; without `keep` each one is deleted once the next
+    is taken (the server has read it by then). Images are requested as JPEG in RGB, at
+    `quality_percent` (the reference asks for 100).
     """
 
-    FRONT_LEFT, FRONT_RIGHT = "frontleft_fisheye_image", "frontright_fisheye_image"
-    RIGHT, BACK, LEFT = "right_fisheye_image", "back_fisheye_image", "left_fisheye_image"
+    def __init__(self, robot, directory, keep=False, quality_percent=100, rpc_timeout_s=20.0):
+        require_sdk()
+        from bosdyn.api import image_pb2
+        from bosdyn.client.image import ImageClient, build_image_request
 
-    def __init__(self, robot, quality_percent=90):
-        from bosdyn.client.image import ImageClient
-
+        robot = getattr(robot, "robot", robot)
         self._images = robot.ensure_client(ImageClient.default_service_name)
-        self._quality = quality_percent
+        self._requests = [build_image_request(s, quality_percent=quality_percent, image_format=image_pb2.Image.FORMAT_JPEG,
+                                              pixel_format=image_pb2.Image.PIXEL_FORMAT_RGB_U8) for s in SPOT_CAMERAS]
+        self._directory, self._keep, self._rpc = directory, keep, rpc_timeout_s
+        self._count = 0
+        self._last = None
+
+    def capture(self, directory):
+        """One capture of the five cameras into `directory`; returns it."""
+        with spot_call("capturing Spot's cameras"):
+            responses = self._images.get_image(self._requests, timeout=self._rpc)
+        return write_capture(responses, directory)
 
     def views(self):
-        import io
+        self._count += 1
+        path = self.capture(os.path.join(self._directory, f"capture_{self._count:04d}"))
+        if self._last is not None and not self._keep:
+            shutil.rmtree(self._last, ignore_errors=True)
+        self._last = path
+        return path
 
-        from bosdyn.client.image import build_image_request
-        from PIL import Image
-
-        sources = [self.FRONT_LEFT, self.FRONT_RIGHT, self.RIGHT, self.BACK, self.LEFT]
-        responses = self._images.get_image([build_image_request(s, quality_percent=self._quality) for s in sources])
-        images = {r.source.name: Image.open(io.BytesIO(r.shot.image.data)).convert("RGB") for r in responses}
-
-        def jpeg(image):
-            out = io.BytesIO()
-            image.save(out, format="JPEG", quality=95)
-            return out.getvalue()
-
-        left_half = images[self.FRONT_RIGHT].rotate(-90, expand=True)
-        right_half = images[self.FRONT_LEFT].rotate(-90, expand=True)
-        front = Image.new("RGB", (left_half.width + right_half.width, max(left_half.height, right_half.height)))
-        front.paste(left_half, (0, 0))
-        front.paste(right_half, (left_half.width, 0))
-        right = images[self.RIGHT].rotate(180)
-        return [jpeg(front), jpeg(right), jpeg(images[self.BACK]), jpeg(images[self.LEFT])]
-
+    def request_fields(self, send_base64=False):
+        return {"cameras": os.path.abspath(self.views())}
 
 # ---------------------------------------------------------------------------
 # The episode
@@ -440,8 +900,9 @@ def run_episode(server, camera, robot, goal_views, prompt, time_limit_s=TIME_LIM
                 clock=time.monotonic, on_step=None, request_timeout=None):
     """One episode: set the goal, then step until `done` or the time limit.
 
-    `goal_views` is a directory or 4 views (None: keep the server's goal; then
-    `prompt` is unused). Each step sends `camera.views()` and executes the action
+    `goal_views` is a directory of views, a capture directory of Spot's five cameras, or
+    4 views (None: keep the server's goal; then `prompt` is unused). Each step sends the
+    camera's observation (`camera.request_fields()`) and executes the action
     on `robot`: `stand_still()` on stop, else `move_by(signs * 0.2)`. The clock
     starts after the goal is set. `on_step(n, reply)` is called with each step's
     reply, before its motion. Any exception stops the robot before it propagates.
@@ -452,7 +913,7 @@ def run_episode(server, camera, robot, goal_views, prompt, time_limit_s=TIME_LIM
     """
     result = {"outcome": None, "steps": 0, "elapsed_s": 0.0, "actions": []}
     if goal_views is not None:
-        goal = server.request({"cmd": "set_goal", "views": encode_views(goal_views, send_base64), "prompt": prompt},
+        goal = server.request({"cmd": "set_goal", **observation_fields(goal_views, send_base64), "prompt": prompt},
                               timeout=request_timeout)
         result.update(prompt=goal.get("prompt"), goal_box=goal.get("goal_box"), goal_detected=goal.get("goal_detected"))
         if goal.get("goal_detected") is False:
@@ -466,7 +927,7 @@ def run_episode(server, camera, robot, goal_views, prompt, time_limit_s=TIME_LIM
                 robot.stand_still()
                 result["outcome"] = "timed_out"
                 break
-            reply = server.request({"cmd": "step", "views": encode_views(camera.views(), send_base64)},
+            reply = server.request({"cmd": "step", **camera.request_fields(send_base64)},
                                    timeout=request_timeout)
             signs = _action_signs(reply)
             result["steps"] += 1
@@ -512,40 +973,115 @@ def format_step(n, reply):
             + ("  done" if reply.get("done") else ""))
 
 
+def add_spot_arguments(ap):
+    """The command-line flags of a Spot connection (shared with tools/spot_collect.py)."""
+    g = ap.add_argument_group("Spot (the Spot SDK)")
+    g.add_argument("--user", help="Spot user (default: $BOSDYN_CLIENT_USERNAME)")
+    g.add_argument("--password", help="Spot password (default: $BOSDYN_CLIENT_PASSWORD)")
+    g.add_argument("--port", type=int, default=None, help="the robot's TLS port (default: the SDK's, 443)")
+    g.add_argument("--cert", metavar="PEM", default=None,
+                   help="the robot's CA certificate (default: the one the SDK ships)")
+    g.add_argument("--own-estop", action="store_true",
+                   help="make this program Spot's e-stop (replaces the robot's e-stop configuration; motor "
+                        "power must be off); otherwise an operator's e-stop must be released")
+    g.add_argument("--estop-timeout", type=float, default=9.0, metavar="S",
+                   help="with --own-estop: Spot stops S seconds after this program stops checking in (default 9)")
+    g.add_argument("--take-lease", action="store_true", help="take the lease from whoever holds it (the tablet)")
+    g.add_argument("--stay-powered", action="store_true",
+                   help="leave Spot standing at the end (default: sit and power off when this program powered it on)")
+    return g
+
+
+def session_from_args(args, client_name):
+    user, password = spot_credentials(args.user, args.password)
+    return SpotSession(args.robot, user, password, port=args.port, cert=args.cert, client_name=client_name,
+                       own_estop=args.own_estop, estop_timeout_s=args.estop_timeout,
+                       take_lease=args.take_lease, stay_powered=args.stay_powered)
+
+
+def error_reason(e):
+    if isinstance(e, SpotError):
+        return e.reason
+    if isinstance(e, (ServerDied, ServerError, ProtocolError)):
+        return "server"
+    if isinstance(e, KeyboardInterrupt):
+        return "interrupted"
+    return "error"
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(
-        description="Runs one last-meter episode against `lastmeter serve` with replayed views and a logging robot.",
+        description="Runs one last-meter episode against `lastmeter serve`: with replayed views and a logging "
+                    "robot (--replay), or on a Spot (--robot).",
         epilog="The last line of stdout is one JSON object with the outcome. Exit 0: succeeded, 2: timed out, 1: error.",
     )
     ap.add_argument("--lastmeter", required=True, metavar="BIN", help="the lastmeter binary")
     ap.add_argument("--weights", required=True, metavar="W", help="the weights directory (docs/DESIGN.md layout)")
     ap.add_argument("--device", default="cpu", help="cpu or wgpu (default cpu)")
-    ap.add_argument("--goal", required=True, metavar="DIR", help="goal views 0,1,2,3")
+    ap.add_argument("--goal", required=True, metavar="DIR",
+                    help="goal views 0,1,2,3, or a capture directory of Spot's five cameras")
     ap.add_argument("--prompt", required=True, help="the object's name, e.g. chair")
-    ap.add_argument("--replay", required=True, nargs="+", metavar="DIR",
-                    help="current views, one directory per step (the last repeats)")
+    source = ap.add_mutually_exclusive_group(required=True)
+    source.add_argument("--replay", nargs="+", metavar="DIR",
+                        help="current views, one directory per step (the last repeats)")
+    source.add_argument("--robot", metavar="HOST", help="run on the Spot at HOST (its address)")
     ap.add_argument("--base64", action="store_true", help="send the images' bytes instead of their paths")
     ap.add_argument("--time-limit", type=float, default=TIME_LIMIT_S, metavar="S", help="seconds (default 100)")
     ap.add_argument("--request-timeout", type=float, default=None, metavar="S",
                     help="give up on a reply after S seconds (default: wait)")
-    ap.add_argument("--verbose", action="store_true", help="echo the server's stderr")
+    ap.add_argument("--captures", metavar="DIR", default=None,
+                    help="with --robot: keep every capture directory here (default: a temporary directory, "
+                         "each capture deleted after its step)")
+    ap.add_argument("--verbose", action="store_true", help="echo the server's stderr (and the Spot SDK's log)")
+    add_spot_arguments(ap)
     args = ap.parse_args(argv)
 
     def step_line(n, reply):
         print(format_step(n, reply), flush=True)
 
+    def episode(server, camera, robot):
+        return run_episode(server, camera, robot, args.goal, args.prompt, time_limit_s=args.time_limit,
+                           send_base64=args.base64, on_step=step_line, request_timeout=args.request_timeout)
+
     try:
-        camera = ReplayCamera(args.replay)
-        robot = LoggingRobot()
-        with LastmeterServer(args.lastmeter, args.weights, args.device, echo_stderr=args.verbose) as server:
-            result = run_episode(server, camera, robot, args.goal, args.prompt, time_limit_s=args.time_limit,
-                                 send_base64=args.base64, on_step=step_line, request_timeout=args.request_timeout)
-    except Exception as e:  # one clear message and a JSON last line, whatever failed
-        print(f"error: {e}", file=sys.stderr)
-        print(json.dumps({"outcome": "error", "error": str(e)}), flush=True)
+        if args.replay:
+            camera = ReplayCamera(args.replay)
+            robot = LoggingRobot()
+            with LastmeterServer(args.lastmeter, args.weights, args.device, echo_stderr=args.verbose) as server:
+                result = episode(server, camera, robot)
+        else:
+            require_sdk()
+            quiet_sdk_logging(args.verbose)
+            session = session_from_args(args, "lastmeter-client")
+            if not is_capture_dir(args.goal):
+                view_paths(args.goal)  # a missing goal is one line, before anything moves
+            # The server first: a weights problem must not cost a robot setup.
+            with LastmeterServer(args.lastmeter, args.weights, args.device, echo_stderr=args.verbose) as server:
+                server.request({"cmd": "reset"}, timeout=args.request_timeout or 600)
+                with contextlib.ExitStack() as stack:
+                    captures = args.captures or stack.enter_context(_temporary_directory("lastmeter-captures-"))
+                    stack.enter_context(session)
+                    camera = SpotCamera(session, captures, keep=args.captures is not None)
+                    robot = SpotRobot(session)
+                    result = episode(server, camera, robot)
+    except (Exception, KeyboardInterrupt) as e:  # one clear message and a JSON last line, whatever failed
+        message = "interrupted" if isinstance(e, KeyboardInterrupt) else str(e)
+        print(f"error: {message}", file=sys.stderr)
+        print(json.dumps({"outcome": "error", "reason": error_reason(e), "error": message}), flush=True)
         return EXIT_ERROR
     print(json.dumps(result), flush=True)
     return EXIT_SUCCEEDED if result["outcome"] == "succeeded" else EXIT_TIMED_OUT
+
+
+@contextlib.contextmanager
+def _temporary_directory(prefix):
+    import tempfile
+
+    path = tempfile.mkdtemp(prefix=prefix)
+    try:
+        yield path
+    finally:
+        shutil.rmtree(path, ignore_errors=True)
 
 
 if __name__ == "__main__":
