@@ -303,8 +303,8 @@ fn video_tensors_ignored_unknown_rejected() {
         for k in extra {
             tensors.insert(k.to_string(), HostTensor::f32(vec![2, 3], vec![0.5; 6]));
         }
-        let mut w = lastmeter::checkpoint::Weights::new(TensorFile::from_tensors("<edited>", tensors), &device);
-        Sam2Model::load(&mut w, config.clone()).and_then(|_| w.finish())
+        let w = lastmeter::checkpoint::Weights::new(TensorFile::from_tensors("<edited>", tensors), &device);
+        Sam2Model::load(&w, config.clone()).and_then(|_| w.finish())
     };
     load(&["memory_attention.layers.0.self_attn.q_proj.weight", "mask_downsample.weight", "no_object_pointer", "occlusion_spatial_embedding_parameter"])
         .unwrap();

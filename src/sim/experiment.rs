@@ -51,6 +51,9 @@ use crate::train::extract::{self, ExtractOptions, Undetected};
 use crate::train::trainer::{self, TrainOptions};
 use crate::output::write_atomic;
 
+/// A heading probe's start heading (degrees) and the decoder's first action there (classes).
+type FirstAction = (i32, [usize; 3]);
+
 /// Starts with their index among the 715 training starts.
 type IndexedStarts = Vec<(usize, Start)>;
 
@@ -181,7 +184,7 @@ struct Experiment {
     /// tau_CoM of the other scenes, once computed.
     taus: BTreeMap<PathBuf, f64>,
     /// Each probed decoder's first actions at the goal position ([`Experiment::heading_probe`]).
-    probes: Vec<(String, Vec<(i32, [usize; 3])>)>,
+    probes: Vec<(String, Vec<FirstAction>)>,
 }
 
 
@@ -486,7 +489,7 @@ impl Experiment {
             let first: Vec<Value> = read_episodes(&dir)?.iter().map(|e| json!([e.start.heading_deg.round() as i32, e.actions.first().copied().unwrap_or([1, 1, 1])])).collect();
             Ok(json!({"first_actions": first}))
         })?;
-        let first: Vec<(i32, [usize; 3])> = serde_json::from_value(result["first_actions"].clone()).map_err(|e| Error::Input(format!("{}: probe:{label}: {e}", self.out.join("manifest.json").display())))?;
+        let first: Vec<FirstAction> = serde_json::from_value(result["first_actions"].clone()).map_err(|e| Error::Input(format!("{}: probe:{label}: {e}", self.out.join("manifest.json").display())))?;
         self.probes.push((label.to_string(), first));
         Ok(())
     }
@@ -707,7 +710,7 @@ fn expert_turn(heading_deg: i32) -> usize {
 
 /// The report's "Heading at the goal" section: per probed decoder, its first turn at each
 /// heading as one character, and where it differs from the expert's.
-fn heading_section(probes: &[(String, Vec<(i32, [usize; 3])>)]) -> String {
+fn heading_section(probes: &[(String, Vec<FirstAction>)]) -> String {
     let d = probes.first().and_then(|(_, f)| f.last()).map_or(0, |(h, _)| *h);
     let mut md = format!(
         "\n## Heading at the goal\n\nThe decoder's first action (no auxiliary stop) with the robot at the goal position, turned \
@@ -719,7 +722,7 @@ fn heading_section(probes: &[(String, Vec<(i32, [usize; 3])>)]) -> String {
     md.push_str(&format!("| expert | `{expert}` | - | - |\n"));
     for (name, first) in probes {
         let sym: String = first.iter().map(|(_, a)| if a[0] != 1 || a[1] != 1 { ['M', 'o', 'P'][a[2].min(2)] } else { ['-', '.', '+'][a[2].min(2)] }).collect();
-        let list = |f: &dyn Fn(&(i32, [usize; 3])) -> bool| {
+        let list = |f: &dyn Fn(&FirstAction) -> bool| {
             let v: Vec<String> = first.iter().filter(|p| f(p)).map(|(h, _)| format!("{h}°")).collect();
             if v.is_empty() { "-".to_string() } else { v.join(", ") }
         };

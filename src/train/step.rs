@@ -39,6 +39,7 @@ use crate::nn::cpu::thin;
 use crate::error::{Error, Result};
 
 /// `c[m, n] = a[m, k] · b[k, n] + bias`, all row-major.
+#[allow(clippy::too_many_arguments)]
 fn linear(a: &[f32], m: usize, b: &[f32], k: usize, n: usize, bias: &[f32], c: &mut [f32], use_thin: bool) {
     if use_thin {
         thin::forward(a, m, b, k, n, bias, c);

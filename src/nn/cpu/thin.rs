@@ -227,8 +227,8 @@ pub fn backward<const A: usize>(
     let per_task = blocks.div_ceil(tasks);
     let dyp = pack_columns(dy, m, n);
     let (wp, dp) = (Shared(w.as_mut_ptr()), Shared(dxt.as_mut_ptr()));
-    let ap: [Shared; A] = std::array::from_fn(|i| Shared(aux[i].as_ptr().cast_mut()));
-    drop(aux);
+    // The tasks reach aux through these pointers only; `aux` itself is not used again.
+    let ap: [Shared; A] = std::array::from_fn(|i| Shared(aux[i].as_mut_ptr()));
     (0..blocks.div_ceil(per_task)).into_par_iter().for_each(|t| {
         let mut g = vec![0.0f32; rows * n];
         let mut xb = vec![0.0f32; 4 * m];
