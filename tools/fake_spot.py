@@ -617,11 +617,15 @@ def respond(response, request, received=None):
     return response
 
 
-class RobotIdService(robot_id_service_pb2_grpc.RobotIdServiceServicer):
-    ADD = staticmethod(robot_id_service_pb2_grpc.add_RobotIdServiceServicer_to_server)
+class OnSpot:
+    """A fake service's link to the fake Spot whose state it serves."""
 
     def __init__(self, spot):
         self.spot = spot
+
+
+class RobotIdService(OnSpot, robot_id_service_pb2_grpc.RobotIdServiceServicer):
+    ADD = staticmethod(robot_id_service_pb2_grpc.add_RobotIdServiceServicer_to_server)
 
     def GetRobotId(self, request, context):
         response = robot_id_pb2.RobotIdResponse()
@@ -632,11 +636,8 @@ class RobotIdService(robot_id_service_pb2_grpc.RobotIdServiceServicer):
         return respond(response, request)
 
 
-class AuthService(auth_service_pb2_grpc.AuthServiceServicer):
+class AuthService(OnSpot, auth_service_pb2_grpc.AuthServiceServicer):
     ADD = staticmethod(auth_service_pb2_grpc.add_AuthServiceServicer_to_server)
-
-    def __init__(self, spot):
-        self.spot = spot
 
     def GetAuthToken(self, request, context):
         response = auth_pb2.GetAuthTokenResponse()
@@ -651,12 +652,9 @@ class AuthService(auth_service_pb2_grpc.AuthServiceServicer):
         return respond(response, request)
 
 
-class TimeSyncService(time_sync_service_pb2_grpc.TimeSyncServiceServicer):
+class TimeSyncService(OnSpot, time_sync_service_pb2_grpc.TimeSyncServiceServicer):
     """The robot's clock is this machine's: the estimate is a zero skew."""
     ADD = staticmethod(time_sync_service_pb2_grpc.add_TimeSyncServiceServicer_to_server)
-
-    def __init__(self, spot):
-        self.spot = spot
 
     def TimeSyncUpdate(self, request, context):
         received = now_timestamp()
@@ -668,11 +666,8 @@ class TimeSyncService(time_sync_service_pb2_grpc.TimeSyncServiceServicer):
         return respond(response, request, received)
 
 
-class DirectoryService(directory_service_pb2_grpc.DirectoryServiceServicer):
+class DirectoryService(OnSpot, directory_service_pb2_grpc.DirectoryServiceServicer):
     ADD = staticmethod(directory_service_pb2_grpc.add_DirectoryServiceServicer_to_server)
-
-    def __init__(self, spot):
-        self.spot = spot
 
     @staticmethod
     def entry(name):
@@ -694,20 +689,23 @@ class DirectoryService(directory_service_pb2_grpc.DirectoryServiceServicer):
         return respond(response, request)
 
 
-class LeaseService(lease_service_pb2_grpc.LeaseServiceServicer):
+class LeaseService(OnSpot, lease_service_pb2_grpc.LeaseServiceServicer):
     """One resource, "body"; acquire fails while someone holds it, take always succeeds."""
     ADD = staticmethod(lease_service_pb2_grpc.add_LeaseServiceServicer_to_server)
 
     def __init__(self, spot):
-        self.spot = spot
+        super().__init__(spot)
         self._sequence = 0
 
-    def _grant(self, request):
+    def _grant(self, request, response):
+        """A new lease for the requester, held by the fake Spot and put into `response`."""
         self._sequence += 1
         lease = lease_pb2.Lease(resource="body", epoch=self.spot.lease_epoch, sequence=[self._sequence])
         owner = lease_pb2.LeaseOwner(client_name=request.header.client_name, user_name=self.spot.username)
         self.spot.lease = (lease, owner)
-        return lease, owner
+        response.status = response.STATUS_OK
+        response.lease.CopyFrom(lease)
+        response.lease_owner.CopyFrom(owner)
 
     def AcquireLease(self, request, context):
         response = lease_pb2.AcquireLeaseResponse()
@@ -718,10 +716,7 @@ class LeaseService(lease_service_pb2_grpc.LeaseServiceServicer):
                 response.status = response.STATUS_RESOURCE_ALREADY_CLAIMED
                 response.lease_owner.CopyFrom(self.spot.lease[1])
             else:
-                lease, owner = self._grant(request)
-                response.status = response.STATUS_OK
-                response.lease.CopyFrom(lease)
-                response.lease_owner.CopyFrom(owner)
+                self._grant(request, response)
         return respond(response, request)
 
     def TakeLease(self, request, context):
@@ -730,10 +725,7 @@ class LeaseService(lease_service_pb2_grpc.LeaseServiceServicer):
             if request.resource != "body":
                 response.status = response.STATUS_INVALID_RESOURCE
             else:
-                lease, owner = self._grant(request)
-                response.status = response.STATUS_OK
-                response.lease.CopyFrom(lease)
-                response.lease_owner.CopyFrom(owner)
+                self._grant(request, response)
         return respond(response, request)
 
     def ReturnLease(self, request, context):
@@ -763,12 +755,9 @@ class LeaseService(lease_service_pb2_grpc.LeaseServiceServicer):
         return respond(response, request)
 
 
-class EstopService(estop_service_pb2_grpc.EstopServiceServicer):
+class EstopService(OnSpot, estop_service_pb2_grpc.EstopServiceServicer):
     """Software e-stop endpoints with challenge/response check-ins and timeouts."""
     ADD = staticmethod(estop_service_pb2_grpc.add_EstopServiceServicer_to_server)
-
-    def __init__(self, spot):
-        self.spot = spot
 
     def _config(self):
         config = estop_pb2.EstopConfig(unique_id=self.spot.estop_config_id)
@@ -869,12 +858,9 @@ class EstopService(estop_service_pb2_grpc.EstopServiceServicer):
         return respond(response, request)
 
 
-class PowerService(power_service_pb2_grpc.PowerServiceServicer):
+class PowerService(OnSpot, power_service_pb2_grpc.PowerServiceServicer):
     """Motor power: on (refused while e-stopped) and off, both immediate."""
     ADD = staticmethod(power_service_pb2_grpc.add_PowerServiceServicer_to_server)
-
-    def __init__(self, spot):
-        self.spot = spot
 
     def PowerCommand(self, request, context):
         response = power_pb2.PowerCommandResponse(power_command_id=next(self.spot.command_ids))
@@ -904,11 +890,8 @@ class PowerService(power_service_pb2_grpc.PowerServiceServicer):
         return respond(response, request)
 
 
-class RobotStateService(robot_state_service_pb2_grpc.RobotStateServiceServicer):
+class RobotStateService(OnSpot, robot_state_service_pb2_grpc.RobotStateServiceServicer):
     ADD = staticmethod(robot_state_service_pb2_grpc.add_RobotStateServiceServicer_to_server)
-
-    def __init__(self, spot):
-        self.spot = spot
 
     def GetRobotState(self, request, context):
         response = robot_state_pb2.RobotStateResponse()
@@ -929,12 +912,9 @@ class RobotStateService(robot_state_service_pb2_grpc.RobotStateServiceServicer):
         return respond(response, request)
 
 
-class RobotCommandService(robot_command_service_pb2_grpc.RobotCommandServiceServicer):
+class RobotCommandService(OnSpot, robot_command_service_pb2_grpc.RobotCommandServiceServicer):
     """Stand, sit, safe power-off, SE2 trajectories (to a point) and SE2 velocities."""
     ADD = staticmethod(robot_command_service_pb2_grpc.add_RobotCommandServiceServicer_to_server)
-
-    def __init__(self, spot):
-        self.spot = spot
 
     def RobotCommand(self, request, context):
         response = robot_command_pb2.RobotCommandResponse()
@@ -1047,12 +1027,9 @@ class RobotCommandService(robot_command_service_pb2_grpc.RobotCommandServiceServ
         return respond(response, request)
 
 
-class ImageService(image_service_pb2_grpc.ImageServiceServicer):
+class ImageService(OnSpot, image_service_pb2_grpc.ImageServiceServicer):
     """The five fisheye cameras: pinhole intrinsics, JPEG (or RAW RGB) images of the current pose."""
     ADD = staticmethod(image_service_pb2_grpc.add_ImageServiceServicer_to_server)
-
-    def __init__(self, spot):
-        self.spot = spot
 
     def _source(self, camera):
         source = image_pb2.ImageSource(name=camera.source, cols=camera.width, rows=camera.height,
@@ -1104,13 +1081,13 @@ class ImageService(image_service_pb2_grpc.ImageServiceServicer):
         return respond(response, request)
 
 
-class GraphNavService(graph_nav_service_pb2_grpc.GraphNavServiceServicer):
+class GraphNavService(OnSpot, graph_nav_service_pb2_grpc.GraphNavServiceServicer):
     """A map held in memory: upload / download / clear, localisation (relative to the nearest
     waypoint, or to the one a request names), and navigate_to a waypoint with an offset."""
     ADD = staticmethod(graph_nav_service_pb2_grpc.add_GraphNavServiceServicer_to_server)
 
     def __init__(self, spot):
-        self.spot = spot
+        super().__init__(spot)
         self._navigation = None  # (command id, goal in odom) of the last navigate_to
 
     def GetLocalizationState(self, request, context):
