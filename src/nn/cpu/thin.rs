@@ -7,13 +7,15 @@
 //! the fallback here) packs both operands into panels on every call, including the
 //! `dY` of a layer once per block of `dW` rows, and reads `W` twice in the backward (for
 //! `dX`, then for Adam). Here:
-//! - the forward reads `W` in place, 16 columns by 256 rows at a time (one L1-sized
-//!   panel, used by every row of `x` before the next; the next panel's lines prefetched);
-//! - the backward walks `W` once, a few rows at a time: for those rows it computes their
+//! - the forward copies `W` 16 columns by 256 rows at a time into an L1 panel, used by every
+//!   row of `x` before the next (the models' rows are a power of two of floats apart: read
+//!   in place, a panel's rows would share one L1 set); the next panel's lines are prefetched;
+//! - the backward walks `W` once, 4 rows at a time: for those rows it computes their
 //!   columns of `dX` (dot products of each row with every row of `dY`, with the weight
 //!   as it was), then their rows of `dW = Xᵀ dY` into an L1-sized buffer, then hands
 //!   both the rows and their gradient to the caller (Adam updates them in place), so
-//!   the weight, its moments and its gradient each cross the memory bus once a step.
+//!   the weight and its moments cross the memory bus once a step and the gradient never;
+//!   the next rows are prefetched while these are computed.
 //!
 //! Every routine is AVX2 + FMA with scalar tails; [`available`] says whether it may run
 //! (elsewhere the caller keeps the `gemm` crate path).
