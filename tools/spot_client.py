@@ -501,7 +501,7 @@ class SpotSession:
     - Lease: acquired, and kept alive from a thread; `take_lease=True` takes it from whoever
       holds it (the tablet), as the reference's scripts do.
     - Power: on and stand at open; at close the robot stands still, then sits and powers off
-      when this session powered it on or owns the e-stop (whose endpoint stops checking in),
+      when this connection powered it on or owns the e-stop (whose endpoint stops checking in),
       unless `stay_powered`.
     """
 
@@ -623,8 +623,8 @@ class SpotSession:
             blocking_stand(self.client(RobotCommandClient), timeout_sec=20, update_frequency=10.0)
 
     def close(self):
-        """Stand still, power off if this session should, return the lease, release the e-stop.
-        Best effort: with the robot gone each step fails fast and is reported once."""
+        """Stand still, power off when this connection powered it on or owns the e-stop, return
+        the lease, release the e-stop. Best effort: with the robot gone each step fails fast and is reported once."""
         if self.robot is None:
             return
         from bosdyn.client.robot_command import RobotCommandClient, RobotCommandBuilder
