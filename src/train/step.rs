@@ -86,45 +86,53 @@ fn column_sums(dy: &[f32], b: usize, d_out: usize) -> Vec<f32> {
     db
 }
 
-/// One layer's backward with [`thin::backward`]: `dX` of its first `dx_rows` inputs (returned,
-/// `[b, dx_rows]`, before SiLU's derivative) and its weight and bias gradients to `sink`, in
-/// one pass over the weight.
-#[allow(clippy::too_many_arguments)]
-fn layer_backward_thin(
-    x: &[f32],
-    dy: &[f32],
+/// One linear layer's backward: its input `x` `[b, d_in]` and upstream gradient `dy`
+/// `[b, d_out]`; `dX` is wanted for the first `dx_rows` inputs.
+struct LayerGrad<'a> {
+    x: &'a [f32],
+    dy: &'a [f32],
     b: usize,
     d_in: usize,
     d_out: usize,
     dx_rows: usize,
-    w: &mut [f32],
-    bias: &mut [f32],
-    state: Option<AdamMoments>,
-    sink: &mut Sink,
-) -> Vec<f32> {
-    let db = column_sums(dy, b, d_out);
-    let mut dxt = vec![0.0f32; dx_rows * b];
-    match sink {
-        Sink::Adam { consts } => {
-            let (wm, wv, bm, bv) = state.expect("Adam moments");
-            let consts = *consts;
-            thin::backward(x, dy, b, d_in, d_out, w, [wm, wv], &mut dxt, dx_rows, |w, g, [m, v]| adam_apply(w, g, m, v, consts));
-            adam_apply(bias, &db, bm, bv, consts);
+}
+
+impl LayerGrad<'_> {
+    /// `dX` (`[b, dx_rows]`, before SiLU's derivative, from the weight before its update) and
+    /// the weight and bias gradients to `sink`: in one pass over the weight with
+    /// [`thin::backward`] when `use_thin`, else with the `gemm` crate.
+    fn backward(&self, w: &mut [f32], bias: &mut [f32], state: Option<AdamMoments>, sink: &mut Sink, use_thin: bool) -> Vec<f32> {
+        let &LayerGrad { x, dy, b, d_in, d_out, dx_rows } = self;
+        let mut dx = vec![0.0f32; b * dx_rows];
+        if !use_thin {
+            // dX = dY Wᵀ: the first dx_rows rows of W, read through swapped strides.
+            matmul(b, dx_rows, d_out, Mat::rows(dy, d_out), Mat::t(&w[..dx_rows * d_out], d_out), &mut dx, dx_rows, false, true);
+            weight_grad(x, dy, b, d_in, d_out, w, bias, state, sink);
+            return dx;
         }
-        Sink::Collect(out) => {
-            let mut gw = vec![0.0f32; d_in * d_out];
-            thin::backward(x, dy, b, d_in, d_out, w, [&mut gw[..]], &mut dxt, dx_rows, |_, g, [o]| o.copy_from_slice(g));
-            out.push(gw);
-            out.push(db);
+        let db = column_sums(dy, b, d_out);
+        let mut dxt = vec![0.0f32; dx_rows * b];
+        match sink {
+            Sink::Adam { consts } => {
+                let (wm, wv, bm, bv) = state.expect("Adam moments");
+                let consts = *consts;
+                thin::backward(x, dy, b, d_in, d_out, w, [wm, wv], &mut dxt, dx_rows, |w, g, [m, v]| adam_apply(w, g, m, v, consts));
+                adam_apply(bias, &db, bm, bv, consts);
+            }
+            Sink::Collect(out) => {
+                let mut gw = vec![0.0f32; d_in * d_out];
+                thin::backward(x, dy, b, d_in, d_out, w, [&mut gw[..]], &mut dxt, dx_rows, |_, g, [o]| o.copy_from_slice(g));
+                out.push(gw);
+                out.push(db);
+            }
         }
+        for (i, col) in dxt.chunks_exact(b.max(1)).enumerate() {
+            for (r, v) in col.iter().enumerate() {
+                dx[r * dx_rows + i] = *v;
+            }
+        }
+        dx
     }
-    let mut dx = vec![0.0f32; b * dx_rows];
-    for (i, col) in dxt.chunks_exact(b.max(1)).enumerate() {
-        for (r, v) in col.iter().enumerate() {
-            dx[r * dx_rows + i] = *v;
-        }
-    }
-    dx
 }
 
 /// The gradient of one linear layer's weight `dW = Xᵀ dY` (`X` `[b, d_in]`,
@@ -293,56 +301,28 @@ fn step_inner(w: &mut [&mut [f32]], boxes: &[f32], scores: &[f32], labels: &[[u8
     let mut collected = Vec::new();
     for k in (0..7).rev() {
         let (din, dout) = d[k];
-        if use_thin {
-            // dX only for the box-feature columns of h₀ (layer 2) and none for the boxes (layer 0).
-            let dx_rows = match k {
-                0 => 0,
-                2 => t2,
-                _ => din,
-            };
-            let (wk, rest) = w.split_at_mut(2 * k + 1);
-            let state = adam.as_deref_mut().map(|a| {
-                let (m0, m1) = a.m.split_at_mut(2 * k + 1);
-                let (v0, v1) = a.v.split_at_mut(2 * k + 1);
-                (&mut m0[2 * k][..], &mut v0[2 * k][..], &mut m1[0][..], &mut v1[0][..])
-            });
-            let (wk, bk) = (&mut wk[2 * k], &mut rest[0]);
-            let mut dx = if matches!(sink, Sink::Adam { .. }) {
-                layer_backward_thin(&xs[k], &g, b, din, dout, dx_rows, wk, bk, state, sink)
-            } else {
-                layer_backward_thin(&xs[k], &g, b, din, dout, dx_rows, wk, bk, None, &mut Sink::Collect(&mut collected))
-            };
-            if k > 0 {
-                silu_backward(&zs[k - 1], &mut dx);
-                g = dx;
-            }
-            continue;
-        }
-        let g_prev = if k > 0 {
-            // dX = dY Wᵀ (for layer 2 only the box-feature columns of h₀: the first t2 rows of W).
-            let cols = if k == 2 { t2 } else { din };
-            let mut dx = vec![0.0f32; b * cols];
-            matmul(b, cols, dout, Mat::rows(&g, dout), Mat::t(&w[2 * k][..cols * dout], dout), &mut dx, cols, false, true);
-            silu_backward(&zs[k - 1], &mut dx);
-            Some(dx)
-        } else {
-            None
+        // dX only for the box-feature columns of h₀ (layer 2) and none for the boxes (layer 0).
+        let dx_rows = match k {
+            0 => 0,
+            2 => t2,
+            _ => din,
         };
         let (wk, rest) = w.split_at_mut(2 * k + 1);
-        let wk = &mut wk[2 * k];
-        let bk = &mut rest[0];
+        let (wk, bk) = (&mut wk[2 * k], &mut rest[0]);
         let state = adam.as_deref_mut().map(|a| {
             let (m0, m1) = a.m.split_at_mut(2 * k + 1);
             let (v0, v1) = a.v.split_at_mut(2 * k + 1);
             (&mut m0[2 * k][..], &mut v0[2 * k][..], &mut m1[0][..], &mut v1[0][..])
         });
-        if matches!(sink, Sink::Adam { .. }) {
-            weight_grad(&xs[k], &g, b, din, dout, wk, bk, state, sink);
+        let layer = LayerGrad { x: &xs[k], dy: &g, b, d_in: din, d_out: dout, dx_rows };
+        let mut dx = if matches!(sink, Sink::Adam { .. }) {
+            layer.backward(wk, bk, state, sink, use_thin)
         } else {
-            weight_grad(&xs[k], &g, b, din, dout, wk, bk, None, &mut Sink::Collect(&mut collected));
-        }
-        if let Some(gp) = g_prev {
-            g = gp;
+            layer.backward(wk, bk, None, &mut Sink::Collect(&mut collected), use_thin)
+        };
+        if k > 0 {
+            silu_backward(&zs[k - 1], &mut dx);
+            g = dx;
         }
     }
     if let Sink::Collect(out) = sink {
