@@ -32,11 +32,17 @@ pub enum Case {
     Decoder,
     /// One control step with the goal cached: views -> action, pre- and post-processing included.
     Step,
+    /// SAM2.1 video model, one tracked frame at 1024 with the memory bank full: image
+    /// encoder, memory attention, SAM head (multimask), memory encoder.
+    Sam2Track,
+    /// The warm control step with `--segment track`, the memory bank full.
+    StepTrack,
 }
 
 impl Case {
     /// Every case, in the comparison table's order.
-    pub const ALL: [Case; 7] = [Case::Dinov2, Case::Owlv2, Case::Owlv2Text, Case::Sam2Image, Case::Sam2Decoder, Case::Decoder, Case::Step];
+    pub const ALL: [Case; 9] =
+        [Case::Dinov2, Case::Owlv2, Case::Owlv2Text, Case::Sam2Image, Case::Sam2Decoder, Case::Decoder, Case::Step, Case::Sam2Track, Case::StepTrack];
 
     /// The name `tools/bench_torch.py` and the criterion benches use.
     pub fn name(self) -> &'static str {
@@ -48,6 +54,8 @@ impl Case {
             Case::Sam2Decoder => "sam2_decoder",
             Case::Decoder => "decoder",
             Case::Step => "step",
+            Case::Sam2Track => "sam2_track",
+            Case::StepTrack => "step_track",
         }
     }
 }
@@ -123,6 +131,43 @@ pub fn prepare(case: Case, device: &Device) -> Result<Run> {
             let (cur_b, goal_b) = (boxes([612.0, 233.0, 801.0, 455.0]), boxes([580.0, 201.0, 790.0, 470.0]));
             Box::new(move || {
                 Ok(finite(model.forward(cur_b.clone(), cur_e.clone(), goal_b.clone(), goal_e.clone())?.logits))
+            })
+        }
+        Case::Sam2Track => {
+            use crate::models::sam2::video::{Sam2VideoModel, VideoSession};
+            let model = Sam2VideoModel::random(Sam2Config::hiera_large_video(), 0, device)?;
+            let x = Tensor::<4>::random([1, 3, 1024, 1024], Distribution::Normal(0.0, 1.0), device);
+            let emb = model.image.image_embeddings(x.clone())?;
+            let mut session = VideoSession::new();
+            // The bank at its steady size: the prompted frame plus the most recent frames and pointers.
+            let v = model.memory.video_config();
+            let fill = v.num_maskmem.max(v.max_object_pointers_in_encoder);
+            for i in 0..fill {
+                model.track_embedded(&mut session, &emb, (i == 0).then_some([212.0, 310.5, 640.0, 902.0]))?;
+            }
+            Box::new(move || {
+                let mut s = session.clone();
+                let out = model.track(&mut s, x.clone(), None)?;
+                Ok(out.pred_masks.iter().all(|x| x.is_finite()))
+            })
+        }
+        Case::StepTrack => {
+            let config = PolicyConfig { segment: crate::pipeline::Segment::Track { redetect_every: 0 }, ..PolicyConfig::default() };
+            let mut policy = Policy::new(Models::random_real(0, device)?, config);
+            policy.set_goal(&bundled_views("goal")?, "chair")?;
+            let current = bundled_views("moved")?;
+            // Fill the bank (the first step detects and prompts), then time tracked steps on it.
+            for _ in 0..7 {
+                policy.step(&current)?;
+            }
+            let state = policy.track_state().clone();
+            Box::new(move || {
+                policy.set_track_state(state.clone());
+                let out = policy.step(&current)?;
+                if !out.current.tracked {
+                    return Err(crate::error::Error::Input("bench step_track: the random SAM2 lost the target, so OWLv2 ran".into()));
+                }
+                Ok(out.logits.iter().flatten().all(|x| x.is_finite()))
             })
         }
         Case::Step => {

@@ -28,19 +28,19 @@ pub struct HubModel {
     pub name: &'static str,
     /// The hub repository.
     pub repo: &'static str,
-    /// Its `config.json`'s `model_type`.
-    pub model_type: &'static str,
+    /// The `model_type`s its `config.json` may have (the hub's SAM2.1 checkpoints are `sam2_video`).
+    pub model_types: &'static [&'static str],
     /// Further files taken when the repository has them (processor and tokenizer files).
     pub extras: &'static [&'static str],
 }
 
 /// The three hub checkpoints of the pipeline (docs/DESIGN.md, "Interfaces").
 pub const HUB_MODELS: [HubModel; 3] = [
-    HubModel { name: "dinov2", repo: "facebook/dinov2-with-registers-large", model_type: "dinov2_with_registers", extras: &["preprocessor_config.json"] },
+    HubModel { name: "dinov2", repo: "facebook/dinov2-with-registers-large", model_types: &["dinov2_with_registers"], extras: &["preprocessor_config.json"] },
     HubModel {
         name: "owlv2",
         repo: "google/owlv2-base-patch16-ensemble",
-        model_type: "owlv2",
+        model_types: &["owlv2"],
         extras: &[
             "preprocessor_config.json",
             "processor_config.json",
@@ -52,7 +52,7 @@ pub const HUB_MODELS: [HubModel; 3] = [
             "added_tokens.json",
         ],
     },
-    HubModel { name: "sam2", repo: "facebook/sam2.1-hiera-large", model_type: "sam2", extras: &["preprocessor_config.json", "processor_config.json"] },
+    HubModel { name: "sam2", repo: "facebook/sam2.1-hiera-large", model_types: &["sam2_video", "sam2"], extras: &["preprocessor_config.json", "processor_config.json"] },
 ];
 
 /// The hub's default address.
@@ -277,8 +277,9 @@ pub fn verify(name: &str, dir: &Path) -> Result<Value> {
     let text = std::fs::read_to_string(&config_path).map_err(|e| Error::io(&config_path, e))?;
     let config: Value = serde_json::from_str(&text).map_err(|e| Error::Input(format!("{}: not JSON: {e}", config_path.display())))?;
     match HUB_MODELS.iter().find(|m| m.name == name) {
-        Some(m) if config.get("model_type").and_then(Value::as_str) != Some(m.model_type) => {
-            return Err(Error::Input(format!("{}: model_type {}, expected \"{}\"", config_path.display(), config.get("model_type").unwrap_or(&Value::Null), m.model_type)));
+        Some(m) if !config.get("model_type").and_then(Value::as_str).is_some_and(|t| m.model_types.contains(&t)) => {
+            let expected = m.model_types.iter().map(|t| format!("\"{t}\"")).collect::<Vec<_>>().join(" or ");
+            return Err(Error::Input(format!("{}: model_type {}, expected {expected}", config_path.display(), config.get("model_type").unwrap_or(&Value::Null))));
         }
         Some(_) => {}
         None => {

@@ -10,7 +10,7 @@ use clap::{Args, Parser, Subcommand, ValueEnum};
 static ALLOC: mimalloc::MiMalloc = mimalloc::MiMalloc;
 use lastmeter::infer::ModelKind;
 use lastmeter::device::Precision;
-use lastmeter::pipeline::{BoxChoice, IouKind, Models, OnLost, Policy, PolicyConfig, Timings, ViewSet, debug};
+use lastmeter::pipeline::{BoxChoice, IouKind, Models, OnLost, Policy, PolicyConfig, Segment, SegmentMode, Timings, ViewSet, debug};
 
 #[derive(Parser)]
 #[command(name = "lastmeter", version, about = "Last-meter navigation: DINOv2 + OWLv2 + SAM2.1 + score decoder on burn")]
@@ -90,6 +90,14 @@ struct PolicyArgs {
     /// When the target is not detected: act on the all-zero embedding (the reference) or stop (stand still; the episode ends as lost).
     #[arg(long, value_enum, default_value = "act")]
     on_lost: Lost,
+    /// How the mask is found: OWLv2 + SAM2 every step (the reference), or detect once and
+    /// track it through SAM2.1's video memory (needs a sam2_video checkpoint; docs/DESIGN.md).
+    #[arg(long, value_enum, default_value = "detect")]
+    segment: SegmentMode,
+    /// With --segment track: detect again every N steps after a prompt (0: only when the
+    /// object score says the target is lost).
+    #[arg(long, default_value_t = 0)]
+    redetect_every: u32,
 }
 
 impl PolicyArgs {
@@ -108,6 +116,7 @@ impl PolicyArgs {
             Lost::Act => OnLost::Act,
             Lost::Stop => OnLost::Stop,
         };
+        c.segment = Segment::new(self.segment, self.redetect_every);
         c
     }
 }
@@ -175,6 +184,11 @@ enum Command {
         /// ordered as the reference does, instead of view directories.
         #[arg(long)]
         cameras: bool,
+        /// With --segment track: the tracking state carried between steps (SAM2.1's video
+        /// memory), read when the file exists and rewritten after the step; remove it to start
+        /// a new episode. A state of another goal, prompt or weights is an error.
+        #[arg(long)]
+        state: Option<PathBuf>,
         #[command(flatten)]
         debug: DebugArgs,
         #[command(flatten)]
@@ -352,16 +366,19 @@ fn has_weights(dir: &Path) -> bool {
 /// directories are captures of Spot's five cameras.
 // The step's inputs as `step` and `demo` parse them; a struct would only rename them.
 #[allow(clippy::too_many_arguments)]
-fn one_step(
-    mut policy: Policy,
-    mut timings: Timings,
-    goal: Option<&Path>,
-    current: Option<&Path>,
-    prompt: &str,
-    previous_box: Option<[f32; 4]>,
+/// Where one step's inputs and extra outputs are (`None` views: the bundled example).
+struct StepFiles<'a> {
+    goal: Option<&'a Path>,
+    current: Option<&'a Path>,
+    /// The views are Spot camera captures.
     cameras: bool,
-    debug_dir: Option<&Path>,
-) -> lastmeter::Result<serde_json::Value> {
+    debug_dir: Option<&'a Path>,
+    /// The tracking state file and what it must belong to.
+    state: Option<(&'a Path, serde_json::Value)>,
+}
+
+fn one_step(mut policy: Policy, mut timings: Timings, files: &StepFiles, prompt: &str, previous_box: Option<[f32; 4]>) -> lastmeter::Result<serde_json::Value> {
+    let (goal, current, cameras, debug_dir) = (files.goal, files.current, files.cameras, files.debug_dir);
     let load = |dir: Option<&Path>, bundled: &str| match dir {
         None => lastmeter::pipeline::views::bundled(bundled),
         Some(dir) if cameras => ViewSet::new(lastmeter::pipeline::stitch::views_from_camera_dir(dir)?),
@@ -373,7 +390,15 @@ fn one_step(
     policy.set_goal(&goal_views, prompt)?;
     timings.push("goal", t.elapsed().as_secs_f64() * 1e3);
     policy.set_previous_box(previous_box);
+    if let Some((file, identity)) = &files.state
+        && let Some(state) = lastmeter::pipeline::track_state::load(file, identity, policy.models().sam2.device())?
+    {
+        policy.set_track_state(state);
+    }
     let out = policy.step(&current_views)?;
+    if let Some((file, identity)) = &files.state {
+        timings.time("save_state", || lastmeter::pipeline::track_state::save(file, policy.track_state(), identity))?;
+    }
     timings.0.extend(out.timings.0.iter().cloned());
     if let Some(dir) = debug_dir {
         let g = policy.goal().expect("set above");
@@ -468,7 +493,7 @@ fn run(cli: Cli) -> lastmeter::Result<()> {
             }
             Ok(())
         }
-        Command::Step { weights, goal, current, prompt, previous_box, cameras, debug, policy } => {
+        Command::Step { weights, goal, current, prompt, previous_box, cameras, state, debug, policy } => {
             lastmeter::pipeline::policy::normalize_prompt(&prompt)?;
             let debug_dir = debug.checked()?;
             let previous = match previous_box.as_deref() {
@@ -477,10 +502,25 @@ fn run(cli: Cli) -> lastmeter::Result<()> {
                 Some(&[x1, y1, x2, y2]) => return Err(lastmeter::Error::Input(format!("--previous-box {x1},{y1},{x2},{y2}: expected finite numbers"))),
                 Some(b) => return Err(lastmeter::Error::Input(format!("--previous-box: {} values, expected 4 (x1,y1,x2,y2)", b.len()))),
             };
+            let config = policy.config();
+            let state = match (&state, config.segment) {
+                (None, _) => None,
+                (Some(_), Segment::Detect) => return Err(lastmeter::Error::Input("--state carries the tracking memory: use it with --segment track".into())),
+                (Some(file), Segment::Track { .. }) => {
+                    let canonical = |p: &Path| std::fs::canonicalize(p).map_err(|e| lastmeter::Error::io(p, e)).map(|p| p.display().to_string());
+                    let identity = serde_json::json!({
+                        "prompt": lastmeter::pipeline::policy::normalize_prompt(&prompt)?,
+                        "goal": canonical(&goal)?,
+                        "weights": canonical(&weights)?,
+                    });
+                    Some((file.as_path(), identity))
+                }
+            };
             let device = policy.compute.init()?;
             let mut timings = Timings::default();
-            let p = timings.time("load_models", || Policy::load(&weights, &device, policy.config()))?;
-            let json = one_step(p, timings, Some(&goal), Some(&current), &prompt, previous, cameras, debug_dir)?;
+            let p = timings.time("load_models", || Policy::load(&weights, &device, config))?;
+            let steps = StepFiles { goal: Some(&goal), current: Some(&current), cameras, debug_dir, state };
+            let json = one_step(p, timings, &steps, &prompt, previous)?;
             println!("{json}");
             Ok(())
         }
@@ -549,7 +589,8 @@ fn run(cli: Cli) -> lastmeter::Result<()> {
                 timings.time("random_models", || Models::random_real(seed, &device))?
             };
             let p = Policy::new(models, policy.config());
-            let mut json = one_step(p, timings, goal.as_deref(), current.as_deref(), &prompt, None, false, debug_dir)?;
+            let steps = StepFiles { goal: goal.as_deref(), current: current.as_deref(), cameras: false, debug_dir, state: None };
+            let mut json = one_step(p, timings, &steps, &prompt, None)?;
             json["weights"] = if real { weights.display().to_string().into() } else { format!("random (seed {seed}): the action is meaningless").into() };
             println!("{}", serde_json::to_string_pretty(&json).expect("json"));
             Ok(())

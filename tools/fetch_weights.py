@@ -56,14 +56,15 @@ import struct
 import sys
 
 HUB_MODELS = {
-    # name: (repo id, config model_type, extra files taken when the repo has them)
-    "dinov2": ("facebook/dinov2-with-registers-large", "dinov2_with_registers", ["preprocessor_config.json"]),
-    "owlv2": ("google/owlv2-base-patch16-ensemble", "owlv2", [
+    # name: (repo id, accepted config model_types, extra files taken when the repo has them)
+    # (the hub's SAM2.1 checkpoints are video models, model_type "sam2_video")
+    "dinov2": ("facebook/dinov2-with-registers-large", ("dinov2_with_registers",), ["preprocessor_config.json"]),
+    "owlv2": ("google/owlv2-base-patch16-ensemble", ("owlv2",), [
         "preprocessor_config.json", "processor_config.json",
         "tokenizer.json", "vocab.json", "merges.txt", "tokenizer_config.json", "special_tokens_map.json",
         "added_tokens.json",
     ]),
-    "sam2": ("facebook/sam2.1-hiera-large", "sam2", ["preprocessor_config.json", "processor_config.json"]),
+    "sam2": ("facebook/sam2.1-hiera-large", ("sam2_video", "sam2"), ["preprocessor_config.json", "processor_config.json"]),
 }
 NAMES = [*HUB_MODELS, "decoder"]
 
@@ -338,8 +339,8 @@ def verify(name, directory):
         raise FetchError(f"{config_path}: not JSON: {e}") from e
     if name in HUB_MODELS:
         expected = HUB_MODELS[name][1]
-        if config.get("model_type") != expected:
-            raise FetchError(f"{config_path}: model_type {config.get('model_type')!r}, expected {expected!r}")
+        if config.get("model_type") not in expected:
+            raise FetchError(f"{config_path}: model_type {config.get('model_type')!r}, expected {' or '.join(map(repr, expected))}")
     else:
         missing = [k for k in ("embed_dim", "pool_size", "box_hidden", "hidden") if not isinstance(config.get(k), int)]
         if missing:

@@ -6,6 +6,7 @@ pub mod decoder;
 pub mod dinov2;
 pub mod owlv2;
 pub mod sam2;
+pub mod sam2_video;
 
 use std::path::Path;
 
@@ -25,6 +26,9 @@ pub enum ModelKind {
     Owlv2,
     /// SAM2.1 (Hiera), box prompts, single-mask output.
     Sam2,
+    /// SAM2.1's video model: box prompts on frame 0, propagated through the frames.
+    #[value(name = "sam2_video")]
+    Sam2Video,
 }
 
 /// Runs `model` from `checkpoint` on the tensors of `inputs` and writes its
@@ -36,6 +40,7 @@ pub fn run(model: ModelKind, checkpoint: &Path, inputs: &Path, output: &Path, de
         ModelKind::Decoder => decoder::infer(checkpoint, inputs, device)?,
         ModelKind::Owlv2 => owlv2::infer(checkpoint, inputs, device)?,
         ModelKind::Sam2 => sam2::infer(checkpoint, inputs, device)?,
+        ModelKind::Sam2Video => sam2_video::infer(checkpoint, inputs, device)?,
     };
     write_safetensors(output, &outputs)?;
     Ok(outputs)

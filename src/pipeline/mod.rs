@@ -10,10 +10,11 @@ pub mod object_embedding;
 pub mod policy;
 pub mod stitch;
 pub mod stop;
+pub mod track_state;
 pub mod views;
 
 pub use object_embedding::{ObjectEmbedding, object_embedding, panorama_features};
-pub use policy::{BoxChoice, Goal, Models, Observation, OnLost, Policy, PolicyConfig, StepOutcome, Timings};
+pub use policy::{BoxChoice, Goal, Models, Observation, OnLost, Policy, PolicyConfig, Segment, SegmentMode, StepOutcome, Timings, TrackState};
 pub use stop::{Action, AuxStop, AuxStopSignal, Direction, Displacement, Episode, EpisodeStatus, IouKind, box_iou, center_of_mass, com_dx, mask_iou};
 pub use views::ViewSet;
 

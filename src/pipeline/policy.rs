@@ -37,7 +37,9 @@ use crate::models::decoder::ScoreDecoder;
 use crate::models::dinov2::Dinov2Model;
 use crate::models::owlv2::processing::{self as owl_proc, Detection};
 use crate::models::owlv2::{ClipTokenizer, Owlv2ForObjectDetection, TextEmbeds};
-use crate::models::sam2::Sam2Model;
+use crate::checkpoint::Checkpoint;
+use crate::models::sam2::video::{Sam2Memory, Sam2VideoModel, VideoSession, validate_video};
+use crate::models::sam2::{Sam2Config, Sam2Model};
 use crate::models::sam2::processing::{IMAGE_MEAN, IMAGE_STD};
 use crate::nn::interpolate::{Filter, resize};
 
@@ -67,6 +69,41 @@ pub enum OnLost {
     Stop,
 }
 
+/// How a step finds the target's mask.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum Segment {
+    /// OWLv2 then SAM2 on every step (the reference).
+    #[default]
+    Detect,
+    /// OWLv2 and a SAM2.1 video prompt on the first step; later steps carry the
+    /// mask through SAM2.1's video memory. OWLv2 runs again when the object score
+    /// says the target is lost (on the same frame, which then becomes a new
+    /// prompted frame), and every `redetect_every` steps when that is not 0.
+    Track {
+        /// Steps after a prompt before the next forced detection (0: only when lost).
+        redetect_every: u32,
+    },
+}
+
+/// [`Segment`]'s kind, as the command lines name it (`--segment`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum SegmentMode {
+    /// OWLv2 then SAM2 on every step (the reference).
+    Detect,
+    /// Detect once, then carry the mask through SAM2.1's video memory.
+    Track,
+}
+
+impl Segment {
+    /// From the command-line options (`redetect_every` counts only when tracking).
+    pub fn new(mode: SegmentMode, redetect_every: u32) -> Self {
+        match mode {
+            SegmentMode::Detect => Segment::Detect,
+            SegmentMode::Track => Segment::Track { redetect_every },
+        }
+    }
+}
+
 /// The rules around the models.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct PolicyConfig {
@@ -82,6 +119,8 @@ pub struct PolicyConfig {
     pub stops_required: u32,
     /// What a step does when nothing is detected.
     pub on_lost: OnLost,
+    /// Detect on every step, or track.
+    pub segment: Segment,
 }
 
 impl Default for PolicyConfig {
@@ -93,6 +132,7 @@ impl Default for PolicyConfig {
             skip_unmasked_views: true,
             stops_required: 2,
             on_lost: OnLost::Act,
+            segment: Segment::Detect,
         }
     }
 }
@@ -136,6 +176,9 @@ pub struct Models {
     pub tokenizer: ClipTokenizer,
     /// SAM2.1.
     pub sam2: Sam2Model,
+    /// SAM2.1's video parts (memory encoder, memory attention, object pointers), for
+    /// [`Segment::Track`]; `Err` says why the checkpoint has none.
+    pub sam2_memory: std::result::Result<Sam2Memory, String>,
     /// Score decoder.
     pub decoder: ScoreDecoder,
 }
@@ -180,9 +223,9 @@ impl Models {
         let dinov2 = Dinov2Model::from_checkpoint(&d, device)?;
         let owlv2 = Owlv2ForObjectDetection::from_checkpoint(&o, device)?;
         let tokenizer = ClipTokenizer::from_dir(&o, owlv2.config.text_config.max_position_embeddings)?;
-        let sam2 = Sam2Model::from_checkpoint(&s, device)?;
+        let (sam2, sam2_memory) = load_sam2(&s, device)?;
         let decoder = ScoreDecoder::from_checkpoint(&c, device)?;
-        let models = Models { dinov2, owlv2, tokenizer, sam2, decoder };
+        let models = Models { dinov2, owlv2, tokenizer, sam2, sam2_memory, decoder };
         models.check(&c.join("config.json"), &d.join("config.json"))?;
         Ok(models)
     }
@@ -194,14 +237,15 @@ impl Models {
         use crate::models::decoder::DecoderConfig;
         use crate::models::dinov2::Dinov2Config;
         use crate::models::owlv2::Owlv2Config;
-        use crate::models::sam2::Sam2Config;
         let owlv2 = Owlv2ForObjectDetection::random(Owlv2Config::base_patch16(), seed.wrapping_add(1), device)?;
         let tokenizer = builtin_tokenizer(owlv2.config.text_config.max_position_embeddings)?;
+        let sam2 = Sam2VideoModel::random(Sam2Config::hiera_large_video(), seed.wrapping_add(2), device)?;
         let models = Models {
             dinov2: Dinov2Model::random(Dinov2Config::vit_large_reg4(), seed, device)?,
             owlv2,
             tokenizer,
-            sam2: Sam2Model::random(Sam2Config::hiera_large(), seed.wrapping_add(2), device)?,
+            sam2: sam2.image,
+            sam2_memory: Ok(sam2.memory),
             decoder: ScoreDecoder::random(DecoderConfig::released(), seed.wrapping_add(3), device)?,
         };
         models.check(Path::new("<random decoder>"), Path::new("<random dinov2>"))?;
@@ -220,6 +264,20 @@ impl Models {
         }
         Ok(())
     }
+}
+
+/// Loads `WEIGHTS/sam2`: the image model, and the video parts when the checkpoint is a
+/// `sam2_video` one that the video model can run (else why not, for [`Segment::Track`]).
+fn load_sam2(dir: &Path, device: &Device) -> Result<(Sam2Model, std::result::Result<Sam2Memory, String>)> {
+    let ckpt = Checkpoint::open(dir)?;
+    let config = ckpt.validated_config(Sam2Config::validate)?;
+    let config_path = dir.join("config.json");
+    if let Err(e) = validate_video(&config, &config_path) {
+        let sam2 = ckpt.weights(device)?.build(|w| Sam2Model::load(w, config))?;
+        return Ok((sam2, Err(e.to_string())));
+    }
+    let m = ckpt.weights(device)?.build(|w| Sam2VideoModel::load(w, config))?;
+    Ok((m.image, Ok(m.memory)))
 }
 
 /// The CLIP BPE vocabulary and OWLv2's tokenizer config, built into the binary (gzipped, 0.5 MB)
@@ -264,6 +322,8 @@ pub struct Observation {
     pub object: ObjectEmbedding,
     /// Which views DINOv2 ran on.
     pub views_encoded: [bool; NUM_VIEWS],
+    /// The mask came from SAM2.1's video memory, not from a detection on this step.
+    pub tracked: bool,
     /// Stage times.
     pub timings: Timings,
 }
@@ -315,6 +375,21 @@ pub struct StepOutcome {
     pub step: u32,
     /// Stage times of this step.
     pub timings: Timings,
+    /// Under [`Segment::Track`], the video memory after this step.
+    pub tracking: Option<TrackingSummary>,
+}
+
+/// The size of the target's video memory after a step.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct TrackingSummary {
+    /// Frames that entered the session.
+    pub frames: usize,
+    /// Frames whose memory is held (conditioning frames and those within reach).
+    pub held: usize,
+    /// Bytes of tensor data held.
+    pub memory_bytes: usize,
+    /// Steps since the last prompted frame.
+    pub since_prompt: u32,
 }
 
 impl StepOutcome {
@@ -348,6 +423,10 @@ impl StepOutcome {
             "detections": self.current.detections,
             "mask_pixels": self.current.mask.count(),
             "views_encoded": self.current.views_encoded,
+            "tracked": self.current.tracked,
+            "tracking": self.tracking.map_or(Value::Null, |t| json!({
+                "frames": t.frames, "held": t.held, "memory_bytes": t.memory_bytes, "since_prompt": t.since_prompt,
+            })),
             "done": self.episode.is_done(),
             "lost": self.episode == EpisodeStatus::Lost,
             "consecutive_stops": self.consecutive_stops,
@@ -371,6 +450,16 @@ pub struct Policy {
     previous_box: Option<[f32; 4]>,
     episode: Episode,
     steps: u32,
+    track: TrackState,
+}
+
+/// What [`Segment::Track`] carries from step to step.
+#[derive(Debug, Clone, Default)]
+pub struct TrackState {
+    /// The target's video memory.
+    pub session: VideoSession,
+    /// Steps since the last prompted (detected) frame.
+    pub since_prompt: u32,
 }
 
 impl Policy {
@@ -381,7 +470,7 @@ impl Policy {
 
     /// A policy around loaded models.
     pub fn new(models: Models, config: PolicyConfig) -> Self {
-        Policy { models, config, goal: None, previous_box: None, episode: Episode::new(config.stops_required, None), steps: 0 }
+        Policy { models, config, goal: None, previous_box: None, episode: Episode::new(config.stops_required, None), steps: 0, track: TrackState::default() }
     }
 
     /// The models.
@@ -409,6 +498,17 @@ impl Policy {
         self.episode = Episode::new(self.config.stops_required, None);
         self.previous_box = None;
         self.steps = 0;
+        self.track = TrackState::default();
+    }
+
+    /// The tracking state ([`Segment::Track`]): the video memory and the steps since the last prompt.
+    pub fn track_state(&self) -> &TrackState {
+        &self.track
+    }
+
+    /// Replaces the tracking state (e.g. one saved by `lastmeter step --state`).
+    pub fn set_track_state(&mut self, state: TrackState) {
+        self.track = state;
     }
 
     /// Computes the goal once (text embedding of the prompt, goal detection, mask,
@@ -455,7 +555,10 @@ impl Policy {
             BoxChoice::ClosestToPrevious => self.previous_box,
             BoxChoice::HighestScore => None,
         };
-        let current = self.observe_inner(views, &goal.text, previous, given)?;
+        let mut track = std::mem::take(&mut self.track);
+        let observed = self.observe_with(views, &goal.text, previous, given, Some(&mut track));
+        self.track = track;
+        let current = observed?;
         let mut timings = current.timings.clone();
         let goal_box = goal.observation.box_or_zeros();
         let d = &self.models.decoder;
@@ -483,6 +586,12 @@ impl Policy {
         self.previous_box = current.panorama_box().map(PixelBox::to_f32);
         let step = self.steps;
         self.steps += 1;
+        let tracking = matches!(self.config.segment, Segment::Track { .. }).then(|| TrackingSummary {
+            frames: self.track.session.frames(),
+            held: self.track.session.held_frames().len(),
+            memory_bytes: self.track.session.memory_bytes(),
+            since_prompt: self.track.since_prompt,
+        });
         Ok(StepOutcome {
             action,
             classes,
@@ -494,6 +603,7 @@ impl Policy {
             step,
             current,
             timings,
+            tracking,
         })
     }
 
@@ -506,6 +616,12 @@ impl Policy {
     /// [`Policy::observe`], or with `given` the mask taken as it is in place of
     /// detection and segmentation (the simulator's ground-truth perception).
     fn observe_inner(&self, views: &ViewSet, text: &TextEmbeds, previous: Option<[f32; 4]>, given: Option<&Mask>) -> Result<Observation> {
+        self.observe_with(views, text, previous, given, None)
+    }
+
+    /// [`Self::observe_inner`]; with `track` (a current observation under [`Segment::Track`])
+    /// the mask comes from, and goes into, the target's video memory.
+    fn observe_with(&self, views: &ViewSet, text: &TextEmbeds, previous: Option<[f32; 4]>, given: Option<&Mask>, track: Option<&mut TrackState>) -> Result<Observation> {
         let m = &self.models;
         let mut timings = Timings::default();
         let (ph, pw) = (PANORAMA_HEIGHT, PANORAMA_WIDTH);
@@ -518,22 +634,70 @@ impl Policy {
             let mask = mask.clone();
             let (features, views_encoded) = timings.time("features", || self.features(views, &mask))?;
             let object = timings.time("object_embedding", || object_embedding(features, &mask))?;
-            return Ok(Observation { detections: n, kept: n, detection, mask, object, views_encoded, timings });
+            return Ok(Observation { detections: n, kept: n, detection, mask, object, views_encoded, timings, tracked: false });
         }
         let panorama = views.panorama_chw();
+        if let (Segment::Track { redetect_every }, Some(track)) = (self.config.segment, track) {
+            let memory = m.sam2_memory.as_ref().map_err(|why| Error::Input(format!("--segment track: the SAM2 checkpoint has no usable video model: {why}")))?;
+            // "detect" is OWLv2 when it ran; "segment" the rest (the image side, memory, mask).
+            let start = Instant::now();
+            let mut detect_ms = None;
+            let segmented = (|| {
+                let sam2 = &m.sam2;
+                let s = sam2.input_size();
+                let px = to_device(crate::models::sam2::processing::preprocess_chw(&panorama, ph, pw, s)?, [1, 3, s, s], sam2.device());
+                let emb = sam2.image_embeddings(px)?;
+                let to_mask = |f: &crate::models::sam2::video::TrackedFrame| {
+                    Mask::new(ph, pw, crate::models::sam2::processing::postprocess_masks(&f.pred_masks, 1, f.mask_hw, (ph, pw)))
+                };
+                let due = !track.session.has_prompt() || (redetect_every > 0 && track.since_prompt >= redetect_every);
+                // A tracked frame goes into the memory only when it keeps the target; a lost
+                // one is replaced by a prompted frame when the detector finds the target again.
+                let mut lost = None;
+                if !due {
+                    let mut trial = track.session.clone();
+                    let out = memory.track_embedded(sam2, &mut trial, &emb, None)?;
+                    let mask = to_mask(&out)?;
+                    if out.object_present() {
+                        track.session = trial;
+                        track.since_prompt += 1;
+                        let score = 1.0 / (1.0 + (-out.object_score_logit).exp());
+                        let detection = mask.tight_box().map(|b| Detection { score, label: 0, bbox: b.to_f32(), index: 0 });
+                        return Ok((0, 0, detection, mask, true));
+                    }
+                    lost = Some(trial);
+                }
+                let t = Instant::now();
+                let (detections, kept, detection) = self.detect(&panorama, text, previous)?;
+                detect_ms = Some(t.elapsed().as_secs_f64() * 1e3);
+                match &detection {
+                    Some(d) => {
+                        let b = crate::models::sam2::processing::scale_boxes(&d.bbox, (ph, pw), s);
+                        let out = memory.track_embedded(sam2, &mut track.session, &emb, Some([b[0], b[1], b[2], b[3]]))?;
+                        track.since_prompt = 1;
+                        Ok((detections, kept, detection, to_mask(&out)?, false))
+                    }
+                    None => {
+                        if let Some(trial) = lost {
+                            track.session = trial;
+                            track.since_prompt += 1;
+                        }
+                        Ok((detections, kept, None, Mask::empty(ph, pw), false))
+                    }
+                }
+            })();
+            let total = start.elapsed().as_secs_f64() * 1e3;
+            if let Some(d) = detect_ms {
+                timings.push("detect", d);
+            }
+            timings.push("segment", total - detect_ms.unwrap_or(0.0));
+            let (detections, kept, detection, mask, tracked) = segmented?;
+            let (features, views_encoded) = timings.time("features", || self.features(views, &mask))?;
+            let object = timings.time("object_embedding", || object_embedding(features, &mask))?;
+            return Ok(Observation { detections, kept, detection, mask, object, views_encoded, timings, tracked });
+        }
 
-        let (detections, kept, detection) = timings.time("detect", || {
-            let s = m.owlv2.config.vision_config.image_size;
-            let px = owl_proc::preprocess_chw(&panorama, ph, pw, s)?;
-            let out = m.owlv2.detect(to_device(px, [1, 3, s, s], m.owlv2.device()), text)?;
-            let q = text.rows();
-            let logits = to_host(out.logits)?.to_f32().expect("f32");
-            let boxes = to_host(out.pred_boxes)?.to_f32().expect("f32");
-            let dets = owl_proc::postprocess(&logits, &boxes, q, (ph, pw), self.config.threshold)?;
-            let kept = owl_proc::filter_overlaps(&dets);
-            let chosen = owl_proc::choose(&dets, &kept, previous.as_ref()).map(|i| dets[i]);
-            Ok((dets.len(), kept.len(), chosen))
-        })?;
+        let (detections, kept, detection) = timings.time("detect", || self.detect(&panorama, text, previous))?;
 
         let mask = timings.time("segment", || match &detection {
             None => Ok(Mask::empty(ph, pw)),
@@ -545,7 +709,23 @@ impl Policy {
 
         let (features, views_encoded) = timings.time("features", || self.features(views, &mask))?;
         let object = timings.time("object_embedding", || object_embedding(features, &mask))?;
-        Ok(Observation { detections, kept, detection, mask, object, views_encoded, timings })
+        Ok(Observation { detections, kept, detection, mask, object, views_encoded, timings, tracked: false })
+    }
+
+    /// Step 2: OWLv2 on the panorama -> (detections above the threshold, kept by the overlap filter, the chosen one).
+    fn detect(&self, panorama: &[f32], text: &TextEmbeds, previous: Option<[f32; 4]>) -> Result<(usize, usize, Option<Detection>)> {
+        let m = &self.models;
+        let (ph, pw) = (PANORAMA_HEIGHT, PANORAMA_WIDTH);
+        let s = m.owlv2.config.vision_config.image_size;
+        let px = owl_proc::preprocess_chw(panorama, ph, pw, s)?;
+        let out = m.owlv2.detect(to_device(px, [1, 3, s, s], m.owlv2.device()), text)?;
+        let q = text.rows();
+        let logits = to_host(out.logits)?.to_f32().expect("f32");
+        let boxes = to_host(out.pred_boxes)?.to_f32().expect("f32");
+        let dets = owl_proc::postprocess(&logits, &boxes, q, (ph, pw), self.config.threshold)?;
+        let kept = owl_proc::filter_overlaps(&dets);
+        let chosen = owl_proc::choose(&dets, &kept, previous.as_ref()).map(|i| dets[i]);
+        Ok((dets.len(), kept.len(), chosen))
     }
 
     /// Which views the mask touches on the feature grid (`DINO_GRID` rows, `4 x DINO_GRID` columns).

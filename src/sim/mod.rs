@@ -103,6 +103,13 @@ pub struct RolloutArgs {
     /// Mask source of the policy.
     #[arg(long, value_enum, default_value = "models")]
     pub perception: PerceptionKind,
+    /// With --perception models: OWLv2 + SAM2 every step, or detect once and track through
+    /// SAM2.1's video memory (the session lasts the episode).
+    #[arg(long, value_enum, default_value = "detect")]
+    pub segment: crate::pipeline::SegmentMode,
+    /// With --segment track: detect again every N steps after a prompt (0: only when lost).
+    #[arg(long, default_value_t = 0)]
+    pub redetect_every: u32,
     /// `eval` (the paper's 49), `train` (the 715), or `R:A:H;R:A:H;...` (metres, degrees, degrees).
     #[arg(long, default_value = "eval", allow_hyphen_values = true)]
     pub starts: String,
@@ -165,7 +172,8 @@ pub fn run(cmd: SimCommand) -> Result<()> {
                 DriverKind::Expert => rollout::Driver::Expert,
                 DriverKind::Policy => {
                     let weights = a.weights.clone().ok_or_else(|| Error::Input("--policy policy needs --weights WEIGHTS (or use --policy expert)".into()))?;
-                    let mut config = PolicyConfig { threshold: a.threshold, ..PolicyConfig::default() };
+                    let segment = crate::pipeline::Segment::new(a.segment, a.redetect_every);
+                    let mut config = PolicyConfig { threshold: a.threshold, segment, ..PolicyConfig::default() };
                     config.aux_stop.enabled = !a.no_aux_stop;
                     if a.mask_iou {
                         config.aux_stop.iou = IouKind::Mask;

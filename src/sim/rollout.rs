@@ -381,14 +381,22 @@ pub fn rollout(opts: &RolloutOptions, device: &burn::tensor::Device) -> Result<(
     }
     pb.finish_and_clear();
 
-    let (driver, perception, weights) = match &opts.driver {
-        Driver::Expert => ("expert", Value::Null, Value::Null),
-        Driver::Policy { weights, perception, .. } => ("policy", json!(perception.name()), json!(weights.display().to_string())),
+    let (driver, perception, weights, segment) = match &opts.driver {
+        Driver::Expert => ("expert", Value::Null, Value::Null, Value::Null),
+        Driver::Policy { weights, perception, config } => {
+            let segment = match (perception, config.segment) {
+                (Perception::GroundTruth, _) => Value::Null,
+                (Perception::Models, crate::pipeline::Segment::Detect) => json!("detect"),
+                (Perception::Models, crate::pipeline::Segment::Track { redetect_every }) => json!({"track": {"redetect_every": redetect_every}}),
+            };
+            ("policy", json!(perception.name()), json!(weights.display().to_string()), segment)
+        }
     };
     let mut summary = json!({
         "scene": scene.path.display().to_string(),
         "driver": driver,
         "perception": perception,
+        "segment": segment,
         "weights": weights,
         "max_steps": opts.max_steps,
         "perturb": opts.perturb.label(),

@@ -221,11 +221,13 @@ impl Default for MaskDecoderConfig {
     }
 }
 
-/// `Sam2Config`: the `config.json` of a `Sam2Model` checkpoint.
+/// `Sam2Config` / `Sam2VideoConfig`: the `config.json` of a SAM2.1 checkpoint.
+/// The hub's `facebook/sam2.1-*` checkpoints are video models (`sam2_video`);
+/// their image side is `Sam2Model`'s, so either type loads as an image model.
 #[derive(Debug, Clone, Deserialize, Serialize)]
 #[serde(default)]
 pub struct Sam2Config {
-    /// Must be `sam2`.
+    /// `sam2` or `sam2_video`.
     pub model_type: String,
     /// Trunk and neck.
     pub vision_config: VisionConfig,
@@ -233,6 +235,148 @@ pub struct Sam2Config {
     pub prompt_encoder_config: PromptEncoderConfig,
     /// Mask decoder.
     pub mask_decoder_config: MaskDecoderConfig,
+    /// The video model's fields (top-level keys of a `sam2_video` config).
+    #[serde(flatten)]
+    pub video: VideoConfig,
+}
+
+/// `Sam2VideoConfig`'s own fields: the memory bank, memory encoder, memory
+/// attention and object pointers (transformers 5.27.1 names and defaults).
+#[derive(Debug, Clone, Deserialize, Serialize)]
+#[serde(default)]
+pub struct VideoConfig {
+    /// Memory frames a tracked frame attends to: the conditioning frames plus the `num_maskmem - 1` most recent.
+    pub num_maskmem: usize,
+    /// Scale of the mask probabilities fed to the memory encoder.
+    pub sigmoid_scale_for_mem_enc: f64,
+    /// Bias of the mask probabilities fed to the memory encoder.
+    pub sigmoid_bias_for_mem_enc: f64,
+    /// A learned embedding marks memories of frames where the object is absent.
+    pub enable_occlusion_spatial_embedding: bool,
+    /// Multimask output in the SAM head at all.
+    pub multimask_output_in_sam: bool,
+    /// Fewest prompt points for multimask output.
+    pub multimask_min_pt_num: usize,
+    /// Most prompt points for multimask output.
+    pub multimask_max_pt_num: usize,
+    /// Multimask output on tracked (unprompted) frames.
+    pub multimask_output_for_tracking: bool,
+    /// Object pointers a tracked frame attends to (conditioning frames' plus recent ones).
+    pub max_object_pointers_in_encoder: usize,
+    /// Conditioning frames used, `-1` for all.
+    pub max_cond_frame_num: i64,
+    /// Sine temporal encoding (projected) on the object pointers.
+    pub enable_temporal_pos_encoding_for_object_pointers: bool,
+    /// Memory-attention width (= the FPN width).
+    pub memory_attention_hidden_size: usize,
+    /// Memory-attention layers.
+    pub memory_attention_num_layers: usize,
+    /// Memory-attention heads.
+    pub memory_attention_num_attention_heads: usize,
+    /// Inner width = `memory_attention_hidden_size / memory_attention_downsample_rate`.
+    pub memory_attention_downsample_rate: usize,
+    /// Hidden width of the memory-attention MLP.
+    pub memory_attention_feed_forward_hidden_size: usize,
+    /// Activation of the memory-attention MLP.
+    pub memory_attention_feed_forward_hidden_act: String,
+    /// Dropout (inactive in eval; kept for the record).
+    pub memory_attention_dropout: f64,
+    /// `[w, h]` of the RoPE grid: the lowest FPN level.
+    pub memory_attention_rope_feat_sizes: Vec<usize>,
+    /// Dropout (inactive in eval; kept for the record).
+    pub memory_attention_rope_dropout: f64,
+    /// `{"rope_type": "axial", "rope_theta": 10000}`.
+    pub rope_parameters: Option<serde_json::Value>,
+    /// Memory-encoder width (= the FPN width).
+    pub memory_encoder_hidden_size: usize,
+    /// Memory width `mem_dim`.
+    pub memory_encoder_output_channels: usize,
+    /// Mask downsampler output width (= the memory-encoder width).
+    pub mask_downsampler_embed_dim: usize,
+    /// Mask downsampler kernel.
+    pub mask_downsampler_kernel_size: usize,
+    /// Mask downsampler stride per layer.
+    pub mask_downsampler_stride: usize,
+    /// Mask downsampler padding.
+    pub mask_downsampler_padding: usize,
+    /// Mask downsampler total stride (layers = log(total) / log(stride)).
+    pub mask_downsampler_total_stride: usize,
+    /// Mask downsampler activation.
+    pub mask_downsampler_hidden_act: String,
+    /// ConvNeXt blocks of the memory fuser.
+    pub memory_fuser_num_layers: usize,
+    /// Memory fuser width (= the memory-encoder width).
+    pub memory_fuser_embed_dim: usize,
+    /// Memory fuser MLP width.
+    pub memory_fuser_intermediate_dim: usize,
+    /// Memory fuser depthwise kernel.
+    pub memory_fuser_kernel_size: usize,
+    /// Memory fuser depthwise padding.
+    pub memory_fuser_padding: usize,
+    /// Initial layer scale (the weights carry the trained one).
+    pub memory_fuser_layer_scale_init_value: f64,
+    /// Memory fuser activation.
+    pub memory_fuser_hidden_act: String,
+}
+
+impl Default for VideoConfig {
+    fn default() -> Self {
+        VideoConfig {
+            num_maskmem: 7,
+            sigmoid_scale_for_mem_enc: 20.0,
+            sigmoid_bias_for_mem_enc: -10.0,
+            enable_occlusion_spatial_embedding: true,
+            multimask_output_in_sam: true,
+            multimask_min_pt_num: 0,
+            multimask_max_pt_num: 1,
+            multimask_output_for_tracking: true,
+            max_object_pointers_in_encoder: 16,
+            max_cond_frame_num: -1,
+            enable_temporal_pos_encoding_for_object_pointers: true,
+            memory_attention_hidden_size: 256,
+            memory_attention_num_layers: 4,
+            memory_attention_num_attention_heads: 1,
+            memory_attention_downsample_rate: 1,
+            memory_attention_feed_forward_hidden_size: 2048,
+            memory_attention_feed_forward_hidden_act: "relu".into(),
+            memory_attention_dropout: 0.1,
+            memory_attention_rope_feat_sizes: vec![64, 64],
+            memory_attention_rope_dropout: 0.1,
+            rope_parameters: None,
+            memory_encoder_hidden_size: 256,
+            memory_encoder_output_channels: 64,
+            mask_downsampler_embed_dim: 256,
+            mask_downsampler_kernel_size: 3,
+            mask_downsampler_stride: 2,
+            mask_downsampler_padding: 1,
+            mask_downsampler_total_stride: 16,
+            mask_downsampler_hidden_act: "gelu".into(),
+            memory_fuser_num_layers: 2,
+            memory_fuser_embed_dim: 256,
+            memory_fuser_intermediate_dim: 1024,
+            memory_fuser_kernel_size: 7,
+            memory_fuser_padding: 3,
+            memory_fuser_layer_scale_init_value: 1e-6,
+            memory_fuser_hidden_act: "gelu".into(),
+        }
+    }
+}
+
+impl VideoConfig {
+    /// `rope_parameters["rope_theta"]` (10000 when absent).
+    pub fn rope_theta(&self) -> f64 {
+        self.rope_parameters.as_ref().and_then(|p| p.get("rope_theta")).and_then(|v| v.as_f64()).unwrap_or(10000.0)
+    }
+
+    /// Mask downsampler layers: `log2(total_stride) // log2(stride)`, as transformers computes it.
+    pub fn mask_downsampler_layers(&self) -> usize {
+        ((self.mask_downsampler_total_stride as f64).log2() / (self.mask_downsampler_stride as f64).log2()).floor() as usize
+    }
+
+    /// Memory-attention head width.
+    pub fn memory_head_dim(&self) -> usize {
+        self.memory_attention_hidden_size / self.memory_attention_downsample_rate.max(1) / self.memory_attention_num_attention_heads.max(1)
+    }
 }
 
 impl Default for Sam2Config {
@@ -242,6 +386,7 @@ impl Default for Sam2Config {
             vision_config: VisionConfig::default(),
             prompt_encoder_config: PromptEncoderConfig::default(),
             mask_decoder_config: MaskDecoderConfig::default(),
+            video: VideoConfig::default(),
         }
     }
 }
@@ -308,8 +453,8 @@ impl Sam2Config {
     /// Checks everything this implementation (and transformers) depends on; `path` names the config.
     pub fn validate(&self, path: &Path) -> Result<()> {
         let err = |field: &str, msg: String| Err(Error::config(path, field, msg));
-        if self.model_type != "sam2" {
-            return err("model_type", format!("expected \"sam2\", found {:?}", self.model_type));
+        if self.model_type != "sam2" && self.model_type != "sam2_video" {
+            return err("model_type", format!("expected \"sam2\" or \"sam2_video\", found {:?}", self.model_type));
         }
         let v = &self.vision_config;
         let bb = &v.backbone_config;

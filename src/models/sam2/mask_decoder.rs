@@ -70,6 +70,9 @@ pub struct DecoderOutput {
     pub all_masks: Tensor<4>,
     /// `[B*N, M]` every mask token's IoU prediction.
     pub all_iou_scores: Tensor<2>,
+    /// `[B*N, M, C]` the mask tokens out of the two-way transformer (the video
+    /// model's object pointers come from the selected one).
+    pub mask_tokens: Tensor<3>,
 }
 
 /// `Sam2MaskDecoder` in eval mode with `multimask_output=False`.
@@ -241,6 +244,7 @@ impl MaskDecoder {
         } else {
             (single, single_iou)
         };
-        DecoderOutput { masks, iou_scores, object_score_logits, all_masks, all_iou_scores: all_iou }
+        let mask_tokens = tokens.narrow(1, 2, m);
+        DecoderOutput { masks, iou_scores, object_score_logits, all_masks, all_iou_scores: all_iou, mask_tokens }
     }
 }

@@ -25,10 +25,13 @@
 pub mod config;
 pub mod hiera;
 pub mod mask_decoder;
+pub mod memory_attention;
+pub mod memory_encoder;
 pub mod neck;
 pub mod processing;
 pub mod prompt_encoder;
 pub mod two_way;
+pub mod video;
 
 use std::path::Path;
 
@@ -59,6 +62,9 @@ fn ignored_on_load(key: &str) -> bool {
 pub struct ImageEmbeddings {
     /// `[B, h, w, C]`: the lowest FPN level used, plus `no_memory_embedding`.
     pub image: Tensor<4>,
+    /// `[B, h, w, C]`: that level as the neck gives it (what the video model's
+    /// memory encoder and memory attention take).
+    pub features: Tensor<4>,
     /// `[B, 4h, 4w, C/8]`: `conv_s0` of the highest-resolution level.
     pub feat_s0: Tensor<4>,
     /// `[B, 2h, 2w, C/4]`: `conv_s1` of the second level.
@@ -214,10 +220,11 @@ impl Sam2Model {
             }
         }
         let c = self.config.vision_config.fpn_hidden_size;
-        let image = levels[2].clone() + self.no_memory_embedding.clone().reshape([1, 1, 1, c]);
+        let features = levels[2].clone();
+        let image = features.clone() + self.no_memory_embedding.clone().reshape([1, 1, 1, c]);
         let feat_s0 = self.mask_decoder.conv_s0.forward(levels[0].clone());
         let feat_s1 = self.mask_decoder.conv_s1.forward(levels[1].clone());
-        Ok(ImageEmbeddings { image, feat_s0, feat_s1 })
+        Ok(ImageEmbeddings { image, features, feat_s0, feat_s1 })
     }
 
     /// The prompt encoder's sparse embeddings of `[B, N, 4]` boxes: `[B*N, 3, C]` host data.
@@ -236,10 +243,8 @@ impl Sam2Model {
                 b * n * 4
             )));
         }
-        let c = self.config.vision_config.fpn_hidden_size;
         let sparse = self.prompt_encoder.embed_boxes(boxes)?;
-        let sparse = to_device(sparse, [b * n, 3, c], &self.device);
-        let out = self.mask_decoder.forward(&emb.image, &self.image_pe, sparse, &self.no_mask_embedding, &emb.feat_s0, &emb.feat_s1, n);
+        let out = self.decode(&emb.image, emb, sparse, 3, n);
         let [_, _, mh, mw] = out.masks.dims();
         let m = self.mask_decoder.num_mask_tokens();
         Ok(Sam2Prediction {
@@ -249,6 +254,15 @@ impl Sam2Model {
             all_masks: out.all_masks.reshape([b, n, m, mh, mw]),
             all_iou_scores: out.all_iou_scores.reshape([b, n, m]),
         })
+    }
+
+    /// The mask decoder on `image` `[B, h, w, C]` (the embeddings' `image`, or the video
+    /// model's memory-conditioned features) with the high-resolution levels of `emb`
+    /// and `sparse` prompt embeddings, `[B*n, tokens, C]` host data.
+    pub(crate) fn decode(&self, image: &Tensor<4>, emb: &ImageEmbeddings, sparse: Vec<f32>, tokens: usize, n: usize) -> mask_decoder::DecoderOutput {
+        let c = self.config.vision_config.fpn_hidden_size;
+        let sparse = to_device(sparse, [image.dims()[0] * n, tokens, c], &self.device);
+        self.mask_decoder.forward(image, &self.image_pe, sparse, &self.no_mask_embedding, &emb.feat_s0, &emb.feat_s1, n)
     }
 
     /// The whole model: `pixel_values` `[B, 3, S, S]` and `[B, n, 4]` boxes.

@@ -127,24 +127,29 @@ impl Neck {
     /// `Sam2SinePositionEmbedding(num_position_features = fpn / 2, normalize=True)`
     /// for an `h x w` level: `[fpn, h, w]`, row-major (y channels, then x channels).
     pub fn position_encoding(&self, h: usize, w: usize) -> Vec<f32> {
-        let npf = self.hidden / 2;
-        let scale = std::f32::consts::TAU;
-        let eps = 1e-6f32;
-        let dim_t: Vec<f32> = (0..npf).map(|i| 10000f32.powf(2.0 * (i / 2) as f32 / npf as f32)).collect();
-        let mut out = vec![0.0f32; 2 * npf * h * w];
-        for y in 0..h {
-            for x in 0..w {
-                let ye = (y + 1) as f32 / (h as f32 + eps) * scale;
-                let xe = (x + 1) as f32 / (w as f32 + eps) * scale;
-                for (i, &d) in dim_t.iter().enumerate() {
-                    // Even features take the sine, odd ones the cosine.
-                    let (py, px) = (ye / d, xe / d);
-                    let (vy, vx) = if i % 2 == 0 { (py.sin(), px.sin()) } else { (py.cos(), px.cos()) };
-                    out[(i * h + y) * w + x] = vy;
-                    out[((npf + i) * h + y) * w + x] = vx;
-                }
+        sine_position_encoding(self.hidden / 2, h, w)
+    }
+}
+
+/// `Sam2SinePositionEmbedding(num_position_features = npf, normalize=True)` for an
+/// `h x w` map: `[2 npf, h, w]`, row-major (y channels, then x channels).
+pub fn sine_position_encoding(npf: usize, h: usize, w: usize) -> Vec<f32> {
+    let scale = std::f32::consts::TAU;
+    let eps = 1e-6f32;
+    let dim_t: Vec<f32> = (0..npf).map(|i| 10000f32.powf(2.0 * (i / 2) as f32 / npf as f32)).collect();
+    let mut out = vec![0.0f32; 2 * npf * h * w];
+    for y in 0..h {
+        for x in 0..w {
+            let ye = (y + 1) as f32 / (h as f32 + eps) * scale;
+            let xe = (x + 1) as f32 / (w as f32 + eps) * scale;
+            for (i, &d) in dim_t.iter().enumerate() {
+                // Even features take the sine, odd ones the cosine.
+                let (py, px) = (ye / d, xe / d);
+                let (vy, vx) = if i % 2 == 0 { (py.sin(), px.sin()) } else { (py.cos(), px.cos()) };
+                out[(i * h + y) * w + x] = vy;
+                out[((npf + i) * h + y) * w + x] = vx;
             }
         }
-        out
     }
+    out
 }

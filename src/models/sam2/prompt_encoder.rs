@@ -133,6 +133,13 @@ impl PromptEncoder {
         s.add("no_mask_embed.weight", [1, c]);
     }
 
+    /// The sparse embeddings of no prompt at all, `[2, C]`: the video model's
+    /// tracked frames pass one padding point and `_embed_points` pads another,
+    /// both `not_a_point_embed`.
+    pub fn embed_nothing(&self) -> Vec<f32> {
+        [self.not_a_point.as_slice(), self.not_a_point.as_slice()].concat()
+    }
+
     /// `no_mask_embed`, the dense embedding added to every image-embedding cell, `[C]`.
     pub fn no_mask_embedding(&self) -> &[f32] {
         &self.no_mask
