@@ -104,6 +104,31 @@ def sam2_decoder_case():
     )
 
 
+def sam2_track_case():
+    """One tracked frame of Sam2VideoModel (streaming) with the memory bank full: image
+    encoder, memory attention, SAM head, memory encoder (what `lastmeter bench sam2-track` runs)."""
+    sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+    from fixtures.sam2 import hiera_large_config
+    from fixtures.sam2_video import make_processor
+    from transformers import Sam2VideoConfig, Sam2VideoModel
+
+    image_cfg = hiera_large_config()
+    cfg = Sam2VideoConfig(vision_config=image_cfg.vision_config.to_dict(), prompt_encoder_config=image_cfg.prompt_encoder_config.to_dict(),
+                          mask_decoder_config=image_cfg.mask_decoder_config.to_dict())
+    cfg._attn_implementation = "sdpa"
+    model = Sam2VideoModel(cfg).eval()
+    processor = make_processor(1024)
+    session = processor.init_video_session(inference_device="cpu", dtype=torch.float32)
+    processor.add_inputs_to_inference_session(session, frame_idx=0, obj_ids=1, input_boxes=[[[212.0, 310.5, 640.0, 902.0]]],
+                                              original_size=(1024, 1024))
+    x = torch.randn(3, 1024, 1024)
+    fill = max(cfg.num_maskmem, cfg.max_object_pointers_in_encoder)
+    with torch.no_grad():
+        for _ in range(fill):
+            model(inference_session=session, frame=x)
+    return "sam2 hiera_large_video_tracked_frame_full_bank", lambda: model(inference_session=session, frame=x)
+
+
 def decoder_case():
     sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
     from fixtures.decoder import ScoreDecoder
@@ -215,7 +240,7 @@ def step_cached_case():
 
 
 CASES = {"decoder": decoder_case, "dinov2": dinov2_case, "owlv2": owlv2_case, "owlv2_text": owlv2_text_case,
-         "sam2_image": sam2_image_case, "sam2_decoder": sam2_decoder_case,
+         "sam2_image": sam2_image_case, "sam2_decoder": sam2_decoder_case, "sam2_track": sam2_track_case,
          "step_reference": step_reference_case, "step_cached": step_cached_case,
          # `lastmeter bench step`'s name for the warm step.
          "step": step_cached_case,

@@ -47,13 +47,14 @@ import subprocess
 import sys
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-CASES = ["dinov2", "owlv2", "owlv2_text", "sam2_image", "sam2_decoder", "decoder", "step"]
+CASES = ["dinov2", "owlv2", "owlv2_text", "sam2_image", "sam2_decoder", "sam2_track", "decoder", "step"]
 LABELS = {
     "dinov2": "DINOv2 ViT-L/14-reg4, 1 view 476x476",
     "owlv2": "OWLv2-B/16 vision tower + heads at 960",
     "owlv2_text": "OWLv2-B/16 text tower, 1 prompt",
     "sam2_image": "SAM2.1 Hiera-L image encoder at 1024",
     "sam2_decoder": "SAM2.1 prompt encoder + mask decoder, 1 box",
+    "sam2_track": "SAM2.1 video model, 1 tracked frame, memory bank full",
     "decoder": "score decoder, released size, B=1",
     "step": "warm control step (goal cached), 4 views",
 }

@@ -9,6 +9,8 @@ saved with save_pretrained, plus the forward inputs and the expected outputs.
     python tools/make_fixtures.py --model dinov2    # one model
     python tools/make_fixtures.py --full DIR        # full-size DINOv2 case (not committed; see tests)
     python tools/make_fixtures.py --model owlv2 --full DIR   # full-size OWLv2 case
+    python tools/make_fixtures.py --model sam2_video   # SAM2.1 video tracking, streamed (tests/fixtures/sam2_video)
+    python tools/make_fixtures.py --model sam2_video --full DIR   # full-size hiera-large video case (not committed)
     python tools/make_fixtures.py --model e2e      # end-to-end step fixture (tests/fixtures/e2e)
     python tools/make_fixtures.py --model pil_resize   # Pillow's view resize on the committed photographs
     python tools/make_fixtures.py --model train    # training loop, scheduler, .pt reader (tests/fixtures/train)
@@ -20,7 +22,7 @@ import sys
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
-from fixtures import decoder, dinov2, e2e, interpolate, object_embedding, owlv2, pil_resize, sam2, train  # noqa: E402
+from fixtures import decoder, dinov2, e2e, interpolate, object_embedding, owlv2, pil_resize, sam2, sam2_video, train  # noqa: E402
 
 MODELS = {
     "decoder": decoder,
@@ -31,6 +33,7 @@ MODELS = {
     "owlv2": owlv2,
     "pil_resize": pil_resize,
     "sam2": sam2,
+    "sam2_video": sam2_video,
     "train": train,
 }
 ROOT = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "tests", "fixtures")
