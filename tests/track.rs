@@ -97,3 +97,22 @@ fn tracking_misuse_is_a_clear_error() {
     let (ok, _, stderr) = step_cli(&e2e().join("weights"), "moved", &["--segment", "track"]);
     assert!(!ok && stderr.contains("video"), "{stderr}");
 }
+
+/// `sim rollout --perception models --segment track`: the session lasts each episode, and the
+/// record says how the masks were found.
+#[test]
+fn simulator_rollouts_track() {
+    let tmp = common::tempdir();
+    let w = weights(tmp.path());
+    let out = tmp.path().join("rollout");
+    let o = std::process::Command::new(env!("CARGO_BIN_EXE_lastmeter"))
+        .args(["sim", "rollout", "--weights", w.to_str().unwrap(), "--perception", "models", "--segment", "track", "--redetect-every", "2"])
+        .args(["--out", out.to_str().unwrap(), "--starts", "1:0:0;1:50:-45", "--max-steps", "3", "--tau-com", "40"])
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let v: Value = serde_json::from_str(&std::fs::read_to_string(out.join("rollouts.json")).unwrap()).unwrap();
+    assert_eq!(v["episodes"], 2);
+    assert_eq!(v["perception"], "models");
+    assert_eq!(v["segment"], serde_json::json!({"track": {"redetect_every": 2}}));
+}
