@@ -260,14 +260,8 @@ impl MemoryEncoder {
             features = features + e.clone().reshape([1, m]);
         }
         let features = round_bf16(features, &device)?;
-        let pe = sine_position_encoding(self.mem_dim / 2, h, w);
-        let mut hwc = vec![0.0f32; pe.len()];
-        for ch in 0..m {
-            for p in 0..h * w {
-                hwc[p * m + ch] = pe[ch * h * w + p];
-            }
-        }
-        Ok(EncodedMemory { features, pos_enc: to_device(hwc, [h * w, m], &device) })
+        let pe = super::chw_to_hwc(&sine_position_encoding(self.mem_dim / 2, h, w), m);
+        Ok(EncodedMemory { features, pos_enc: to_device(pe, [h * w, m], &device) })
     }
 }
 

@@ -139,13 +139,7 @@ impl Sam2Model {
         }
         let (h, wd) = config.embedding_grid();
         let image_pe_host = shared.grid(h, wd);
-        let mut hwc = vec![0.0f32; image_pe_host.len()];
-        for ch in 0..c {
-            for p in 0..h * wd {
-                hwc[p * c + ch] = image_pe_host[ch * h * wd + p];
-            }
-        }
-        let image_pe = to_device(hwc, [1, h * wd, c], &device);
+        let image_pe = to_device(chw_to_hwc(&image_pe_host, c), [1, h * wd, c], &device);
         let no_mask_embedding = to_device(prompt_encoder.no_mask_embedding().to_vec(), [c], &device);
         Ok(Sam2Model {
             config,
@@ -270,6 +264,18 @@ impl Sam2Model {
         let emb = self.image_embeddings(pixel_values)?;
         self.predict(&emb, boxes, n)
     }
+}
+
+/// `[C, h, w]` row-major host data -> `[h*w, C]` (channels-last), for grids made channels-first.
+pub fn chw_to_hwc(chw: &[f32], c: usize) -> Vec<f32> {
+    let hw = chw.len() / c.max(1);
+    let mut hwc = vec![0.0f32; chw.len()];
+    for ch in 0..c {
+        for p in 0..hw {
+            hwc[p * c + ch] = chw[ch * hw + p];
+        }
+    }
+    hwc
 }
 
 /// The accepted `pixel_values` shape for `config`: `[B >= 1, 3, S, S]`, `S` the prompt encoder's image size.

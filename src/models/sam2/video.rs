@@ -255,14 +255,8 @@ impl MemoryParts {
         let mut m = self.0;
         let c = image.config.vision_config.fpn_hidden_size;
         let (h, wd) = image.config.embedding_grid();
-        let pe = image.neck().position_encoding(h, wd);
-        let mut hwc = vec![0.0f32; pe.len()];
-        for ch in 0..c {
-            for p in 0..h * wd {
-                hwc[p * c + ch] = pe[ch * h * wd + p];
-            }
-        }
-        m.features_pos = to_device(hwc, [1, h * wd, c], image.device());
+        let pe = super::chw_to_hwc(&image.neck().position_encoding(h, wd), c);
+        m.features_pos = to_device(pe, [1, h * wd, c], image.device());
         m
     }
 }
