@@ -7,6 +7,7 @@ mod cli;
 mod decoder;
 mod dinov2;
 mod e2e;
+mod e2e_track;
 mod fetch;
 mod half;
 mod inputs;

@@ -12,6 +12,7 @@ saved with save_pretrained, plus the forward inputs and the expected outputs.
     python tools/make_fixtures.py --model sam2_video   # SAM2.1 video tracking, streamed (tests/fixtures/sam2_video)
     python tools/make_fixtures.py --model sam2_video --full DIR   # full-size hiera-large video case (not committed)
     python tools/make_fixtures.py --model e2e      # end-to-end step fixture (tests/fixtures/e2e)
+    python tools/make_fixtures.py --model e2e_track   # end-to-end tracking episodes (tests/fixtures/e2e_track; needs e2e)
     python tools/make_fixtures.py --model pil_resize   # Pillow's view resize on the committed photographs
     python tools/make_fixtures.py --model train    # training loop, scheduler, .pt reader (tests/fixtures/train)
 """
@@ -22,12 +23,13 @@ import sys
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
-from fixtures import decoder, dinov2, e2e, interpolate, object_embedding, owlv2, pil_resize, sam2, sam2_video, train  # noqa: E402
+from fixtures import decoder, dinov2, e2e, e2e_track, interpolate, object_embedding, owlv2, pil_resize, sam2, sam2_video, train  # noqa: E402
 
 MODELS = {
     "decoder": decoder,
     "dinov2": dinov2,
     "e2e": e2e,
+    "e2e_track": e2e_track,
     "interpolate": interpolate,
     "object_embedding": object_embedding,
     "owlv2": owlv2,
