@@ -2,7 +2,9 @@
 //! frames, as transformers 5.27.1 computes it in streaming mode: a box prompt
 //! makes a frame a conditioning frame; every other frame is segmented from the
 //! memory of the conditioning frames, the `num_maskmem - 1` most recent
-//! frames and up to `max_object_pointers_in_encoder` object pointers.
+//! frames and up to `max_object_pointers_in_encoder` object pointers
+//! ([`VideoSession::for_video`]: a video known in advance, as
+//! `propagate_in_video_iterator` runs it).
 //!
 //! Per frame ([`Sam2VideoModel::track`]): the image side of [`Sam2Model`]; on a
 //! tracked frame the memory attention conditions the lowest FPN level on the
