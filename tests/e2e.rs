@@ -156,12 +156,6 @@ impl Host for burn::tensor::Tensor<3> {
     }
 }
 
-fn read_mask(path: &Path) -> Vec<bool> {
-    let img = image::open(path).unwrap_or_else(|e| panic!("{}: {e}", path.display())).to_luma8();
-    assert_eq!(img.dimensions(), (1920, 640), "{}", path.display());
-    img.pixels().map(|p| p.0[0] > 127).collect()
-}
-
 fn read_embedding(path: &Path) -> Vec<f32> {
     TensorFile::open(path).unwrap().take("embedding", &[]).unwrap().to_f32().unwrap()
 }
@@ -180,7 +174,7 @@ fn check_observation(what: &str, got: &Observation, exp: &Value) {
         }
         (g, _) => panic!("{what}: chosen detection {g:?} vs expected {}", exp["chosen_box"]),
     }
-    let mask = read_mask(&root().join(exp["mask"].as_str().unwrap()));
+    let mask = common::read_mask(&root().join(exp["mask"].as_str().unwrap()));
     let differ = got.mask.data().iter().zip(&mask).filter(|(a, b)| a != b).count();
     let set = mask.iter().filter(|&&v| v).count();
     assert_eq!(set as u64, exp["mask_pixels"].as_u64().unwrap(), "{what}: the fixture's mask PNG and mask_pixels disagree");
@@ -363,7 +357,7 @@ fn step_f16_on_wgpu_keeps_the_decisions() {
             assert!(worst <= 2.0, "f16 {name}: {what} {} vs {} (more than 2 px apart)", got[key], exp["box"]);
         }
         for (which, exp) in [("current", &c["current_obs"]), ("goal", &c["goal_obs"])] {
-            let mask = |p: &Path| lastmeter::pipeline::Mask::new(640, 1920, read_mask(p)).unwrap();
+            let mask = |p: &Path| lastmeter::pipeline::Mask::new(640, 1920, common::read_mask(p)).unwrap();
             let got_mask = mask(&debug.join(format!("{which}_mask.png")));
             // Both empty (nothing detected) agree fully.
             let m = lastmeter::pipeline::mask_iou(&got_mask, &mask(&root().join(exp["mask"].as_str().unwrap()))).unwrap().unwrap_or(1.0);

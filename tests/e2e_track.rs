@@ -29,12 +29,6 @@ fn weights(tmp: &Path) -> PathBuf {
     dst
 }
 
-fn read_mask(path: &Path) -> Vec<bool> {
-    let img = image::open(path).unwrap_or_else(|e| panic!("{}: {e}", path.display())).to_luma8();
-    assert_eq!(img.dimensions(), (1920, 640), "{}", path.display());
-    img.pixels().map(|p| p.0[0] > 127).collect()
-}
-
 fn f64s(v: &Value) -> Vec<f64> {
     v.as_array().unwrap().iter().flat_map(|x| x.as_array().map_or_else(|| vec![x.as_f64().unwrap()], |r| r.iter().map(|y| y.as_f64().unwrap()).collect())).collect()
 }
@@ -76,7 +70,7 @@ fn tracked_episodes_match_pytorch() {
                 }
                 _ => panic!("{what}: box {}", got["box"]),
             }
-            let mask = read_mask(&common::fixture_root("e2e_track").join(st["mask"].as_str().unwrap()));
+            let mask = common::read_mask(&common::fixture_root("e2e_track").join(st["mask"].as_str().unwrap()));
             let set = mask.iter().filter(|&&v| v).count();
             assert_eq!(set as u64, st["mask_pixels"].as_u64().unwrap(), "{what}: the fixture's mask PNG and mask_pixels disagree");
             let differ = out.current.mask.data().iter().zip(&mask).filter(|(a, b)| a != b).count();

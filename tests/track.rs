@@ -71,7 +71,7 @@ fn tracking_state_carries_across_step_processes() {
         eprintln!("step {i} ({set}): tracked {} tracking {}", got["tracked"], got["tracking"]);
     }
     assert!(state.is_file());
-    assert!(tracked > 0 || policy.track_state().session.frames() > 0, "nothing entered the video memory");
+    assert!(tracked > 0, "no step of the episode was tracked");
 }
 
 /// Misuse is one clear error: a state of another prompt, `--state` while detecting, and

@@ -588,7 +588,7 @@ impl Policy {
         self.steps += 1;
         let tracking = matches!(self.config.segment, Segment::Track { .. }).then(|| TrackingSummary {
             frames: self.track.session.frames(),
-            held: self.track.session.held_frames().len(),
+            held: self.track.session.held().count(),
             memory_bytes: self.track.session.memory_bytes(),
             since_prompt: self.track.since_prompt,
         });

@@ -176,3 +176,10 @@ pub fn infer_cli_with(model: &str, ckpt: &Path, inputs: &Path, out_dir: &Path, e
     assert!(!stderr.contains("panicked") && !stderr.contains("internal error"), "panic: {stderr}");
     (o.status.success(), stderr, out.exists())
 }
+
+/// A 1920 x 640 panorama mask PNG (mode L, 0 / 255) as the pipeline's row-major flags.
+pub fn read_mask(path: &Path) -> Vec<bool> {
+    let img = image::open(path).unwrap_or_else(|e| panic!("{}: {e}", path.display())).to_luma8();
+    assert_eq!(img.dimensions(), (1920, 640), "{}", path.display());
+    img.pixels().map(|p| p.0[0] > 127).collect()
+}

@@ -41,7 +41,6 @@ use crate::nn::{Activation, Linear};
 use super::config::{Sam2Config, VideoConfig};
 use super::memory_attention::{MEMORY_KV_DIM, MemoryAttention, MemoryBank};
 use super::memory_encoder::{EncodedMemory, MemoryEncoder};
-use super::processing::{postprocess_masks, preprocess_chw, scale_boxes};
 use super::two_way::FeedForward;
 use super::{ImageEmbeddings, Sam2Model};
 
@@ -97,11 +96,6 @@ impl VideoSession {
     /// The memory of `frame`, if the session still holds it.
     pub fn memory(&self, frame: usize) -> Option<&FrameMemory> {
         self.cond.iter().find(|(i, _)| *i == frame).map(|(_, m)| m).or_else(|| self.tracked.get(&frame))
-    }
-
-    /// Frames whose memory the session holds (conditioning frames first).
-    pub fn held_frames(&self) -> Vec<usize> {
-        self.cond.iter().map(|(i, _)| *i).chain(self.tracked.keys().copied()).collect()
     }
 
     /// The video's length, when it was known in advance ([`Self::for_video`]).
@@ -161,15 +155,6 @@ impl TrackedFrame {
     pub fn object_present(&self) -> bool {
         self.object_score_logit > 0.0
     }
-}
-
-/// A tracked frame at the image's own size.
-#[derive(Debug, Clone)]
-pub struct TrackedMask {
-    /// The model's output.
-    pub frame: TrackedFrame,
-    /// `[height, width]` row-major binary mask.
-    pub mask: Vec<bool>,
 }
 
 /// The video model's own parts (memory encoder, memory attention, object
@@ -240,11 +225,6 @@ impl Sam2VideoModel {
     /// [`Sam2Memory::track_embedded`] with this image model.
     pub fn track_embedded(&self, session: &mut VideoSession, emb: &ImageEmbeddings, prompt: Option<[f32; 4]>) -> Result<TrackedFrame> {
         self.memory.track_embedded(&self.image, session, emb, prompt)
-    }
-
-    /// [`Sam2Memory::track_chw`] with this image model.
-    pub fn track_chw(&self, session: &mut VideoSession, chw: &[f32], hw: (usize, usize), prompt: Option<[f32; 4]>) -> Result<TrackedMask> {
-        self.memory.track_chw(&self.image, session, chw, hw, prompt)
     }
 }
 
@@ -407,24 +387,6 @@ impl Sam2Memory {
         let next = session.frames;
         session.tracked.retain(|&i, _| i + reach >= next);
         Ok(TrackedFrame { frame: t, conditioning, pred_masks: low, mask_hw: (mh, mw), object_score_logit, iou_score, conditioned_features: pix_feat })
-    }
-
-    /// [`Self::track`] on an image in `[0, 1]`, `[3, height, width]`, with the box
-    /// (if any) in its own pixels: the image processor, the model, and
-    /// `post_process_masks` to the image's size.
-    pub fn track_chw(&self, image: &Sam2Model, session: &mut VideoSession, chw: &[f32], (h, w): (usize, usize), prompt: Option<[f32; 4]>) -> Result<TrackedMask> {
-        if h == 0 || w == 0 {
-            return Err(Error::Input("sam2 video: empty image".into()));
-        }
-        let s = image.input_size();
-        let px = to_device(preprocess_chw(chw, h, w, s)?, [1, 3, s, s], image.device());
-        let prompt = prompt.map(|b| {
-            let v = scale_boxes(&b, (h, w), s);
-            [v[0], v[1], v[2], v[3]]
-        });
-        let frame = self.track(image, session, px, prompt)?;
-        let mask = postprocess_masks(&frame.pred_masks, 1, frame.mask_hw, (h, w));
-        Ok(TrackedMask { frame, mask })
     }
 
     /// `_prepare_memory_conditioned_features`' inputs for tracked frame `t`: the
