@@ -20,7 +20,7 @@ fn bench(c: &mut Criterion) {
         let d = heads * hd;
         let qkv: Vec<f32> = (0..batch * n * 3 * d).map(|i| ((i * 7919) % 1000) as f32 * 2e-3 - 1.0).collect();
         let mut out = vec![MaybeUninit::new(0.0f32); batch * n * d];
-        let s = Shape { batch, heads, nq: n, nk: n, head_dim: hd };
+        let s = Shape::new(batch, heads, n, n, hd);
         let h = |c: usize| Heads::packed(&qkv, n, 3 * d, c * d, hd);
         g.throughput(Throughput::Elements(4 * (batch * heads * n * n * hd) as u64));
         g.sample_size(10);

@@ -81,7 +81,7 @@ pub fn multi_head(q: Operand, k: Operand, v: Operand, heads: usize, head_dim: us
             head_stride: if m.dims[1] == 1 { 0 } else { m.dims[2] * m.dims[3] },
             query_stride: m.dims[3],
         });
-        let shape = cpu::attention::Shape { batch: b, heads, nq, nk, head_dim };
+        let shape = cpu::attention::Shape::new(b, heads, nq, nk, head_dim);
         let mut out = cpu::output(b * nq * width);
         cpu::attention::attention(
             shape,
@@ -99,4 +99,46 @@ pub fn multi_head(q: Operand, k: Operand, v: Operand, heads: usize, head_dim: us
     let mask = mask.map(|m| m.tensor(heads, &device));
     let a = attention(split(q, nq), split(k, nk), split(v, nk), mask, None, AttentionModuleOptions::default());
     a.swap_dims(1, 2).reshape([b, nq, width])
+}
+
+/// `softmax(q k^T / sqrt(head_dim)) values` per head where every head weighs the same
+/// `values` `[B, Nk, Dv]`: `[B, Nq, heads * Dv]`, head `h` in columns `h Dv..(h + 1) Dv`.
+///
+/// This is attention with the value projection moved past the softmax: the rows of the
+/// softmax sum to 1, so `P (M Wᵀ + b) = (P M) Wᵀ + b`, and where the values' input `M` is
+/// narrower than a head (SAM2's 64-wide memory under 256-wide heads) the product with the
+/// keys' weights is the only one at full width.
+pub fn multi_head_shared_values(q: Operand, k: Operand, values: &Tensor<3>, heads: usize, head_dim: usize) -> Tensor<3> {
+    let [b, nq, qw] = q.tensor.dims();
+    let [kb, nk, kw] = k.tensor.dims();
+    let [vb, nv, dv] = values.dims();
+    let width = heads * head_dim;
+    assert!(kb == b && vb == b && nv == nk, "attention: q [{b}, {nq}], k [{kb}, {nk}], values [{vb}, {nv}] do not match");
+    assert!(q.col + width <= qw && k.col + width <= kw, "attention: {heads} heads of {head_dim} past the operand widths");
+    let scale = 1.0 / (head_dim as f32).sqrt();
+    let device = q.tensor.device();
+    if cpu::serves(&device) {
+        let views = [&q.tensor, &k.tensor, values].map(|t| cpu::View::of(t.clone()));
+        fn at(view: &cpu::View, col: usize, n: usize, w: usize, head_stride: usize) -> cpu::attention::Heads<'_> {
+            cpu::attention::Heads { data: view.data(), offset: col, batch_stride: n * w, token_stride: w, head_stride }
+        }
+        let shape = cpu::attention::Shape { batch: b, heads, nq, nk, head_dim, value_dim: dv };
+        let mut out = cpu::output(b * nq * heads * dv);
+        cpu::attention::attention(
+            shape,
+            at(&views[0], q.col, nq, qw, head_dim),
+            at(&views[1], k.col, nk, kw, head_dim),
+            at(&views[2], 0, nk, dv, 0),
+            None,
+            scale,
+            &mut out,
+        );
+        // SAFETY: attention writes every output.
+        return cpu::tensor(unsafe { cpu::written(out) }, [b, nq, heads * dv]);
+    }
+    let split = |o: Operand, n: usize| o.tensor.narrow(2, o.col, width).reshape([b, n, heads, head_dim]).swap_dims(1, 2);
+    let scores = split(q, nq).matmul(split(k, nk).swap_dims(2, 3)).mul_scalar(scale);
+    let p = burn::tensor::activation::softmax(scores, 3);
+    let v = values.clone().reshape([b, 1, nk, dv]).expand([b, heads, nk, dv]);
+    p.matmul(v).swap_dims(1, 2).reshape([b, nq, heads * dv])
 }

@@ -22,7 +22,7 @@ use burn::tensor::{Device, Tensor};
 
 use crate::checkpoint::{ShapeList, Weights, to_device};
 use crate::error::{Error, Result};
-use crate::nn::attention::{Operand, multi_head};
+use crate::nn::attention::{Operand, multi_head, multi_head_shared_values};
 use crate::nn::{Activation, LayerNorm, Linear};
 
 use super::config::VideoConfig;
@@ -94,24 +94,40 @@ impl Rope {
 struct RopeAttention {
     q_proj: Linear,
     k_proj: Linear,
-    v_proj: Linear,
-    o_proj: Linear,
+    values: Values,
     heads: usize,
     head_dim: usize,
+}
+
+/// How the values reach the output.
+#[derive(Debug)]
+enum Values {
+    /// `o_proj(attention(q, k, v_proj(value)))`, as transformers computes it.
+    Projected { v_proj: Linear, o_proj: Linear },
+    /// `vo_proj(attention(q, k, value))`: the value projection moved past the softmax (its
+    /// rows sum to 1) and folded into `o_proj`, where the values' input is narrower than the
+    /// heads (`heads * kv_in < I`). For the cross-attention to the 64-wide memory under one
+    /// 256-wide head, the product of the weights with the values then runs 64 wide instead of
+    /// 256, and no `[N, I]` value tensor is made for the bank's tens of thousands of tokens.
+    Folded(Linear),
 }
 
 impl RopeAttention {
     fn load(w: &Weights, cfg: &VideoConfig, kv_in: usize) -> Result<Self> {
         let c = cfg.memory_attention_hidden_size;
         let inner = c / cfg.memory_attention_downsample_rate;
-        Ok(RopeAttention {
-            q_proj: Linear::load(&w.pp("q_proj"), c, inner, true)?,
-            k_proj: Linear::load(&w.pp("k_proj"), kv_in, inner, true)?,
-            v_proj: Linear::load(&w.pp("v_proj"), kv_in, inner, true)?,
-            o_proj: Linear::load(&w.pp("o_proj"), inner, c, true)?,
-            heads: cfg.memory_attention_num_attention_heads,
-            head_dim: cfg.memory_head_dim(),
-        })
+        let heads = cfg.memory_attention_num_attention_heads;
+        let head_dim = cfg.memory_head_dim();
+        let values = if heads * kv_in < inner {
+            let (v, o) = (w.pp("v_proj"), w.pp("o_proj"));
+            let (v_w, v_b) = (v.host("weight", &[inner, kv_in])?, v.host("bias", &[inner])?);
+            let (o_w, o_b) = (o.host("weight", &[c, inner])?, o.host("bias", &[c])?);
+            let (weight, bias) = fold_value_projection(&v_w, &v_b, &o_w, &o_b, heads, kv_in);
+            Values::Folded(Linear::from_pytorch(weight, Some(bias), heads * kv_in, c, w.options()))
+        } else {
+            Values::Projected { v_proj: Linear::load(&w.pp("v_proj"), kv_in, inner, true)?, o_proj: Linear::load(&w.pp("o_proj"), inner, c, true)? }
+        };
+        Ok(RopeAttention { q_proj: Linear::load(&w.pp("q_proj"), c, inner, true)?, k_proj: Linear::load(&w.pp("k_proj"), kv_in, inner, true)?, values, heads, head_dim })
     }
 
     fn shapes(s: &ShapeList, cfg: &VideoConfig, kv_in: usize) {
@@ -123,14 +139,37 @@ impl RopeAttention {
         s.linear("o_proj", inner, c);
     }
 
-    /// `residual + o_proj(attention(rope(q), rope(k), v))`.
+    /// `residual + o_proj(attention(rope(q), rope(k), v_proj(value)))`.
     fn forward_add(&self, query: Tensor<3>, key: Tensor<3>, value: Tensor<3>, rope_q: &Rope, rope_k: &Rope, residual: Tensor<3>) -> Tensor<3> {
-        let q = rope_q.apply(self.q_proj.forward(query));
-        let k = rope_k.apply(self.k_proj.forward(key));
-        let v = self.v_proj.forward(value);
-        let a = multi_head(Operand::whole(q), Operand::whole(k), Operand::whole(v), self.heads, self.head_dim, None);
-        self.o_proj.forward_add(a, residual)
+        let q = Operand::whole(rope_q.apply(self.q_proj.forward(query)));
+        let k = Operand::whole(rope_k.apply(self.k_proj.forward(key)));
+        match &self.values {
+            Values::Projected { v_proj, o_proj } => {
+                let v = Operand::whole(v_proj.forward(value));
+                o_proj.forward_add(multi_head(q, k, v, self.heads, self.head_dim, None), residual)
+            }
+            Values::Folded(vo_proj) => vo_proj.forward_add(multi_head_shared_values(q, k, &value, self.heads, self.head_dim), residual),
+        }
     }
+}
+
+/// The one linear map `a -> o_proj(v_proj_h(a_h) per head h)` on `[.., heads * kv_in]`
+/// (head `h`'s attention-weighted inputs `a_h` side by side), PyTorch layout, summed in f64:
+/// weight `W_o[:, head h] W_v[head h]`, bias `W_o b_v + b_o`.
+fn fold_value_projection(v_w: &[f32], v_b: &[f32], o_w: &[f32], o_b: &[f32], heads: usize, kv_in: usize) -> (Vec<f32>, Vec<f32>) {
+    let inner = v_b.len();
+    let hd = inner / heads;
+    let mut weight = vec![0.0f32; o_b.len() * heads * kv_in];
+    let mut bias = vec![0.0f32; o_b.len()];
+    for (c, (row, o_row)) in weight.chunks_exact_mut(heads * kv_in).zip(o_w.chunks_exact(inner)).enumerate() {
+        for h in 0..heads {
+            for j in 0..kv_in {
+                row[h * kv_in + j] = (0..hd).map(|d| o_row[h * hd + d] as f64 * v_w[(h * hd + d) * kv_in + j] as f64).sum::<f64>() as f32;
+            }
+        }
+        bias[c] = (o_b[c] as f64 + o_row.iter().zip(v_b).map(|(&a, &b)| a as f64 * b as f64).sum::<f64>()) as f32;
+    }
+    (weight, bias)
 }
 
 /// `Sam2VideoMemoryAttentionLayer` (pre-norm self-attention, cross-attention to
@@ -250,5 +289,56 @@ impl MemoryAttention {
             x = layer.linear2.forward_add(layer.linear1.forward_act(q, layer.act), x);
         }
         Ok(self.layer_norm.forward(x))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::fold_value_projection;
+
+    fn rand(n: usize, seed: u64) -> Vec<f32> {
+        let mut x = seed.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+        (0..n)
+            .map(|_| {
+                x = x.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+                ((x >> 40) as f32 / (1u64 << 24) as f32) * 2.0 - 1.0
+            })
+            .collect()
+    }
+
+    /// With attention weights that sum to 1 per head, `o_proj(P_h v_proj_h(M))` over the
+    /// heads equals the folded map of `P_h M` (f64 on both sides).
+    #[test]
+    fn the_folded_projection_is_the_projection_after_the_softmax() {
+        let (heads, kv_in, hd, c, nk) = (2, 3, 5, 4, 6);
+        let inner = heads * hd;
+        let (v_w, v_b, o_w, o_b) = (rand(inner * kv_in, 1), rand(inner, 2), rand(c * inner, 3), rand(c, 4));
+        let memory = rand(nk * kv_in, 5);
+        // One query's softmax weights per head.
+        let p: Vec<Vec<f64>> = (0..heads)
+            .map(|h| {
+                let e: Vec<f64> = rand(nk, 10 + h as u64).iter().map(|&x| (x as f64 * 2.0).exp()).collect();
+                let sum: f64 = e.iter().sum();
+                e.iter().map(|x| x / sum).collect()
+            })
+            .collect();
+        // transformers' order: values projected, weighted, concatenated, projected out.
+        let mut attended = vec![0.0f64; inner];
+        for h in 0..heads {
+            for d in 0..hd {
+                let row = h * hd + d;
+                attended[row] = (0..nk)
+                    .map(|j| p[h][j] * (v_b[row] as f64 + (0..kv_in).map(|i| v_w[row * kv_in + i] as f64 * memory[j * kv_in + i] as f64).sum::<f64>()))
+                    .sum();
+            }
+        }
+        let want: Vec<f64> = (0..c).map(|o| o_b[o] as f64 + (0..inner).map(|i| o_w[o * inner + i] as f64 * attended[i]).sum::<f64>()).collect();
+        // Folded: the weighted memory per head, then the one map.
+        let (w, b) = fold_value_projection(&v_w, &v_b, &o_w, &o_b, heads, kv_in);
+        let weighted: Vec<f64> = (0..heads * kv_in).map(|x| (0..nk).map(|j| p[x / kv_in][j] * memory[j * kv_in + x % kv_in] as f64).sum()).collect();
+        for o in 0..c {
+            let got = b[o] as f64 + (0..heads * kv_in).map(|i| w[o * heads * kv_in + i] as f64 * weighted[i]).sum::<f64>();
+            assert!((got - want[o]).abs() < 1e-5 * want[o].abs().max(1.0), "output {o}: {got} vs {}", want[o]);
+        }
     }
 }

@@ -89,12 +89,22 @@ pub struct Shape {
     pub nq: usize,
     /// Keys (and values) per batch entry.
     pub nk: usize,
-    /// Width of a head.
+    /// Width of a query and key head (the scores' reduction).
     pub head_dim: usize,
+    /// Width of a value head, and so of an output head (`head_dim` but where the values
+    /// are narrower than the keys, as when a value projection is folded past the softmax).
+    pub value_dim: usize,
 }
 
-/// `out[b, i, h * hd + d] = softmax_j(scale * q_i . k_j, masked) v_j[d]`;
-/// `out` is `[batch, nq, heads * head_dim]`. A query that sees no key gets
+impl Shape {
+    /// Values as wide as queries and keys.
+    pub fn new(batch: usize, heads: usize, nq: usize, nk: usize, head_dim: usize) -> Self {
+        Shape { batch, heads, nq, nk, head_dim, value_dim: head_dim }
+    }
+}
+
+/// `out[b, i, h * vd + d] = softmax_j(scale * q_i . k_j, masked) v_j[d]`;
+/// `out` is `[batch, nq, heads * value_dim]`. A query that sees no key gets
 /// zeros (as PyTorch's SDPA gives for a fully masked row). Every element of
 /// `out` is written.
 pub fn attention(s: Shape, q: Heads, k: Heads, v: Heads, mask: Option<Mask>, scale: f32, out: &mut [MaybeUninit<f32>]) {
@@ -104,12 +114,36 @@ pub fn attention(s: Shape, q: Heads, k: Heads, v: Heads, mask: Option<Mask>, sca
 /// [`attention`] with a given micro-kernel (tests compare them).
 #[allow(clippy::too_many_arguments)]
 pub fn attention_with(kernel: Kernel, s: Shape, q: Heads, k: Heads, v: Heads, mask: Option<Mask>, scale: f32, out: &mut [MaybeUninit<f32>]) {
-    let Shape { batch, heads, nq, nk, head_dim: hd } = s;
-    let width = heads * hd;
+    attention_as(kernel, Schedule::best(s), s, q, k, v, mask, scale, out)
+}
+
+/// How the work is laid out; every schedule computes the same bits (a test checks it).
+#[derive(Clone, Copy, Debug)]
+struct Schedule {
+    /// Query tiles that go through the keys together ([`tile_group`]).
+    group: usize,
+    /// Whether each head's keys and values are packed once by every thread, its query tiles
+    /// then split between them (few heads), rather than one task per head packing its own.
+    shared: bool,
+}
+
+impl Schedule {
+    fn best(s: Shape) -> Self {
+        let threads = rayon::current_num_threads();
+        let flops = (s.nq * s.nk * (s.head_dim + s.value_dim) * s.batch * s.heads) as u64 * 2;
+        let shared = threads > 1 && flops >= 1 << 20 && s.batch * s.heads < 2 * threads;
+        Schedule { group: tile_group(s.head_dim, s.value_dim), shared }
+    }
+}
+
+#[allow(clippy::too_many_arguments)]
+fn attention_as(kernel: Kernel, schedule: Schedule, s: Shape, q: Heads, k: Heads, v: Heads, mask: Option<Mask>, scale: f32, out: &mut [MaybeUninit<f32>]) {
+    let Shape { batch, heads, nq, nk, head_dim: hd, value_dim: vd } = s;
+    let width = heads * vd;
     assert_eq!(out.len(), batch * nq * width, "attention: out has {} values for [{batch}, {nq}, {width}]", out.len());
     q.check("q", batch, heads, nq, hd);
     k.check("k", batch, heads, nk, hd);
-    v.check("v", batch, heads, nk, hd);
+    v.check("v", batch, heads, nk, vd);
     if let Some(m) = mask
         && batch * heads * nq * nk > 0
     {
@@ -125,35 +159,95 @@ pub fn attention_with(kernel: Kernel, s: Shape, q: Heads, k: Heads, v: Heads, ma
     }
     let tiles = nq.div_ceil(NR);
     let units = batch * heads;
-    // Few heads (tests, small batches): cut each head's query tiles into chunks,
-    // each packing that head's keys and values itself.
     let threads = rayon::current_num_threads();
-    let chunks = if units >= 2 * threads { 1 } else { tiles.min((2 * threads).div_ceil(units)) };
-    let per = tiles.div_ceil(chunks);
+    let flops = (nq * nk * (hd + vd) * units) as u64 * 2;
+    let parallel = threads > 1 && flops >= 1 << 20;
     let op = SendPtr(out.as_mut_ptr().cast());
-    let work = |u: usize| {
-        let (bh, c) = (u / chunks, u % chunks);
-        let (b, h) = (bh / heads, bh % heads);
+    let (kp, vp) = (nk.div_ceil(MR), vd.div_ceil(MR));
+    let (k_len, v_len) = (kp * hd * MR, vp * nk * MR);
+    let group = schedule.group;
+    if !schedule.shared {
+        // Enough heads for every thread: one task per head, packing its keys and values into
+        // the thread's own buffers (which stay in its L2 for small windows).
+        let work = |u: usize| {
+            SCRATCH.with(|sc| {
+                let sc = &mut *sc.borrow_mut();
+                let (b, h) = (u / heads, u % heads);
+                sc.k_panels.resize(k_len);
+                sc.v_panels.resize(v_len);
+                pack_keys(&k, b, h, nk, hd, 0, sc.k_panels.as_mut_slice());
+                pack_values(&v, b, h, nk, vd, sc.v_panels.as_mut_slice());
+                let panels = Panels { keys: sc.k_panels.as_slice(), values: sc.v_panels.as_slice() };
+                head(kernel, s, b, h, 0..tiles, group, &q, panels, mask.as_ref(), scale, op, &mut sc.tiles);
+            })
+        };
+        if parallel && units > 1 {
+            (0..units).into_par_iter().for_each(work);
+        } else {
+            (0..units).for_each(work);
+        }
+        return;
+    }
+    // Few heads (one memory attention, tests, small batches): each head's keys and values
+    // packed once, by every thread, then its query tiles cut into chunks, one task each
+    // (packing them per chunk read and wrote the keys and values once per chunk: 29 MB
+    // each for SAM2's memory bank).
+    let mut packed = AlignedBuf::zeros(units * (k_len + v_len));
+    let (kpan, vpan) = packed.as_mut_slice().split_at_mut(units * k_len);
+    let key_task = KEY_PANELS_PER_TASK * hd * MR;
+    kpan.par_chunks_mut(k_len).enumerate().for_each(|(u, dst)| {
+        dst.par_chunks_mut(key_task).enumerate().for_each(|(i, d)| pack_keys(&k, u / heads, u % heads, nk, hd, i * KEY_PANELS_PER_TASK, d))
+    });
+    vpan.par_chunks_mut(nk * MR).enumerate().for_each(|(i, dst)| {
+        let (u, p) = (i / vp, i % vp);
+        pack_value_panel(&v, u / heads, u % heads, nk, vd, p, dst)
+    });
+    let (kpan, vpan) = (&*kpan, &*vpan);
+    let chunks = tiles.min((2 * threads).div_ceil(units));
+    let per = tiles.div_ceil(chunks);
+    (0..units * chunks).into_par_iter().for_each(|i| {
+        let (u, c) = (i / chunks, i % chunks);
         let t0 = c * per;
         if t0 >= tiles {
             return;
         }
-        let t1 = (t0 + per).min(tiles);
-        SCRATCH.with(|sc| head(kernel, s, b, h, t0, t1, &q, &k, &v, mask.as_ref(), scale, op, &mut sc.borrow_mut()));
-    };
-    let total = units * chunks;
-    let flops = (nq * nk * hd * units) as u64 * 4;
-    if total == 1 || threads == 1 || flops < 1 << 20 {
-        (0..total).for_each(work);
-    } else {
-        (0..total).into_par_iter().for_each(work);
-    }
+        let panels = Panels { keys: &kpan[u * k_len..][..k_len], values: &vpan[u * v_len..][..v_len] };
+        let tiles = t0..(t0 + per).min(tiles);
+        SCRATCH.with(|sc| head(kernel, s, u / heads, u % heads, tiles, group, &q, panels, mask.as_ref(), scale, op, &mut sc.borrow_mut().tiles));
+    });
 }
+
+/// Key panels per packing task where one head's keys are packed by every thread.
+const KEY_PANELS_PER_TASK: usize = 64;
+
+/// Query tiles that go through the keys together: each chunk of key and value panels is
+/// read from L2 by that many tiles in turn (for the memory bank's 28,736 keys at head width
+/// 256, 29 MB of key panels stream from memory once per group instead of once per tile).
+/// As many as fit, with the chunk's panels, in `L2_BUDGET`; at most `MAX_GROUP`. Each tile's
+/// arithmetic is the same whatever the group.
+fn tile_group(hd: usize, vd: usize) -> usize {
+    let f = std::mem::size_of::<f32>();
+    let vp = vd.div_ceil(MR);
+    let chunk = KEYS * hd * f + vp * KEYS * MR * f;
+    let tile = hd * NR * f + vp * MR * NR * f;
+    (L2_BUDGET.saturating_sub(chunk) / tile).clamp(1, MAX_GROUP)
+}
+
+/// Bytes of L2 a group's tiles and the current key chunk may take (Zen 3's is 512 KiB).
+const L2_BUDGET: usize = 384 << 10;
+/// The largest tile group.
+const MAX_GROUP: usize = 8;
 
 #[derive(Default)]
 struct Scratch {
     k_panels: AlignedBuf,
     v_panels: AlignedBuf,
+    tiles: TileScratch,
+}
+
+/// A tile group's buffers.
+#[derive(Default)]
+struct TileScratch {
     q_t: AlignedBuf,
     s_t: AlignedBuf,
     o_t: AlignedBuf,
@@ -163,123 +257,154 @@ thread_local! {
     static SCRATCH: RefCell<Scratch> = RefCell::new(Scratch::default());
 }
 
-/// Query tiles `t0..t1` of head `h` of batch entry `b`.
+/// One head's packed operands: keys as A panels `[hd][MR]` (S^T = K . Q^T reduces over the
+/// head dimension), values transposed as A panels `[nk][MR]` (O^T = V^T . P^T reduces over keys).
+#[derive(Clone, Copy)]
+struct Panels<'a> {
+    keys: &'a [f32],
+    values: &'a [f32],
+}
+
+/// Key panels `p0..` of head `(b, h)` into `out` (as many as it holds, up to the last key).
+fn pack_keys(k: &Heads, b: usize, h: usize, nk: usize, hd: usize, p0: usize, out: &mut [f32]) {
+    let r0 = p0 * MR;
+    let rows = (out.len() / (hd * MR) * MR).min(nk - r0);
+    pack_a(&k.data[k.at(b, h, 0)..], k.token_stride, r0, rows, 0, hd, out);
+}
+
+/// Every value panel of head `(b, h)`, `[vp][nk][MR]`.
+fn pack_values(v: &Heads, b: usize, h: usize, nk: usize, vd: usize, out: &mut [f32]) {
+    for (p, dst) in out.chunks_exact_mut(nk * MR).enumerate() {
+        pack_value_panel(v, b, h, nk, vd, p, dst);
+    }
+}
+
+/// Value panel `p` (value dimensions `p MR..`) of head `(b, h)`: `[nk][MR]`, zero-padded past `vd`.
+fn pack_value_panel(v: &Heads, b: usize, h: usize, nk: usize, vd: usize, p: usize, out: &mut [f32]) {
+    let d0 = p * MR;
+    let w = MR.min(vd - d0);
+    for (key, dst) in out[..nk * MR].chunks_exact_mut(MR).enumerate() {
+        let src = &v.data[v.at(b, h, key) + d0..][..w];
+        let dst: &mut [f32; MR] = dst.try_into().unwrap();
+        match src.try_into() {
+            // A fixed-size copy (inline moves; one of a run-time length calls memmove,
+            // 12 % of the time of SAM2's 64-token windows).
+            Ok(whole) => *dst = whole,
+            // The last, partial panel element by element (also no memmove), zero-padded.
+            Err(_) => {
+                for (i, d) in dst.iter_mut().enumerate() {
+                    *d = src.get(i).copied().unwrap_or(0.0);
+                }
+            }
+        }
+    }
+}
+
+/// Query tiles `tiles` of head `h` of batch entry `b`, `group` at a time.
 #[allow(clippy::too_many_arguments)]
 fn head(
     kernel: Kernel,
     s: Shape,
     b: usize,
     h: usize,
-    t0: usize,
-    t1: usize,
+    tiles: std::ops::Range<usize>,
+    group: usize,
     q: &Heads,
-    k: &Heads,
-    v: &Heads,
+    panels: Panels,
     mask: Option<&Mask>,
     scale: f32,
     out: SendPtr,
-    sc: &mut Scratch,
+    sc: &mut TileScratch,
 ) {
-    let Shape { nq, nk, head_dim: hd, heads, .. } = s;
-    let width = heads * hd;
-    let kp = nk.div_ceil(MR);
-    let vp = hd.div_ceil(MR);
-    let nk_pad = kp * MR;
-    // Keys as A panels [hd][MR]: S^T = K . Q^T reduces over the head dimension.
-    sc.k_panels.resize(kp * hd * MR);
-    let kpan = sc.k_panels.as_mut_slice();
-    pack_a(&k.data[k.at(b, h, 0)..], k.token_stride, 0, nk, 0, hd, kpan);
-    // Values transposed, as A panels [nk][MR]: O^T = V^T . P^T reduces over keys.
-    sc.v_panels.resize(vp * nk * MR);
-    let vpan = sc.v_panels.as_mut_slice();
-    for key in 0..nk {
-        let src = &v.data[v.at(b, h, key)..][..hd];
-        for (p, part) in src.chunks(MR).enumerate() {
-            let dst: &mut [f32; MR] = (&mut vpan[(p * nk + key) * MR..][..MR]).try_into().unwrap();
-            match part.try_into() {
-                // A fixed-size copy (inline moves; one of a run-time length calls memmove,
-                // 12 % of the time of SAM2's 64-token windows).
-                Ok(whole) => *dst = whole,
-                // The last, partial panel element by element (also no memmove), zero-padded.
-                Err(_) => {
-                    for (i, d) in dst.iter_mut().enumerate() {
-                        *d = part.get(i).copied().unwrap_or(0.0);
-                    }
-                }
-            }
-        }
-    }
-    sc.q_t.resize(hd * NR);
+    let Shape { nq, nk, head_dim: hd, value_dim: vd, heads, .. } = s;
+    let width = heads * vd;
+    let vp = vd.div_ceil(MR);
+    let nk_pad = nk.div_ceil(MR) * MR;
+    let (kpan, vpan) = (panels.keys, panels.values);
+    assert!((1..=MAX_GROUP).contains(&group), "attention: a group of {group} tiles");
+    let (qt_len, ot_len) = (hd * NR, vp * MR * NR);
+    sc.q_t.resize(group * qt_len);
     sc.s_t.resize(KEYS.min(nk_pad) * NR);
-    sc.o_t.resize(vp * MR * NR);
-    for t in t0..t1 {
-        let q0 = t * NR;
-        let nt = NR.min(nq - q0);
-        // Q^T tile [hd][NR], scaled, zero columns past the last query.
-        let qt = sc.q_t.as_mut_slice();
-        pack_qt(&q.data[q.at(b, h, q0)..], q.token_stride, nt, hd, scale, qt);
-        let ot = sc.o_t.as_mut_slice();
+    sc.o_t.resize(group * ot_len);
+    for g0 in tiles.clone().step_by(group) {
+        let g1 = (g0 + group).min(tiles.end);
+        for t in g0..g1 {
+            let q0 = t * NR;
+            // Q^T tile [hd][NR], scaled, zero columns past the last query.
+            pack_qt(&q.data[q.at(b, h, q0)..], q.token_stride, NR.min(nq - q0), hd, scale, &mut sc.q_t.as_mut_slice()[(t - g0) * qt_len..][..qt_len]);
+        }
         // The online softmax, chunk by chunk of keys: `max` is each query's largest score
         // so far (-inf while every key it saw was hidden), `sums` its sum of exp(score - max),
         // O^T its sum of exp(score - max) v; a larger max rescales both.
-        let mut max = [f32::NEG_INFINITY; NR];
-        let mut sums = [0.0f32; NR];
+        let mut max = [[f32::NEG_INFINITY; NR]; MAX_GROUP];
+        let mut sums = [[0.0f32; NR]; MAX_GROUP];
         for k0 in (0..nk).step_by(KEYS) {
             let kc = KEYS.min(nk - k0);
-            let st = &mut sc.s_t.as_mut_slice()[..kc * NR];
-            for (i, p) in (k0 / MR..(k0 + kc).div_ceil(MR)).enumerate() {
-                let rows = MR.min(k0 + kc - p * MR);
-                // SAFETY: panel p holds hd * MR floats, the Q^T tile hd * NR; rows i*MR.. of the chunk's S^T
-                // (`rows` of them, the chunk's last key at most) are in the buffer.
-                unsafe { tile(kernel, hd, kpan[p * hd * MR..].as_ptr(), qt.as_ptr(), st[i * MR * NR..].as_mut_ptr(), NR, rows, NR, false) };
-            }
-            if let Some(m) = mask {
-                for j in 0..nt {
-                    let base = b * m.batch_stride + h * m.head_stride + (q0 + j) * m.query_stride + k0;
-                    for (key, &hidden) in m.hidden[base..][..kc].iter().enumerate() {
-                        if hidden {
-                            st[key * NR + j] = f32::NEG_INFINITY;
+            for t in g0..g1 {
+                let (q0, i) = (t * NR, t - g0);
+                let nt = NR.min(nq - q0);
+                let qt = &sc.q_t.as_slice()[i * qt_len..][..qt_len];
+                let ot = &mut sc.o_t.as_mut_slice()[i * ot_len..][..ot_len];
+                let st = &mut sc.s_t.as_mut_slice()[..kc * NR];
+                let (max, sums) = (&mut max[i], &mut sums[i]);
+                for (i, p) in (k0 / MR..(k0 + kc).div_ceil(MR)).enumerate() {
+                    let rows = MR.min(k0 + kc - p * MR);
+                    // SAFETY: panel p holds hd * MR floats, the Q^T tile hd * NR; rows i*MR.. of the chunk's S^T
+                    // (`rows` of them, the chunk's last key at most) are in the buffer.
+                    unsafe { tile(kernel, hd, kpan[p * hd * MR..].as_ptr(), qt.as_ptr(), st[i * MR * NR..].as_mut_ptr(), NR, rows, NR, false) };
+                }
+                if let Some(m) = mask {
+                    for j in 0..nt {
+                        let base = b * m.batch_stride + h * m.head_stride + (q0 + j) * m.query_stride + k0;
+                        for (key, &hidden) in m.hidden[base..][..kc].iter().enumerate() {
+                            if hidden {
+                                st[key * NR + j] = f32::NEG_INFINITY;
+                            }
                         }
                     }
                 }
-            }
-            let before = max;
-            column_max(st, &mut max);
-            // A query that has seen no visible key subtracts 0: its exps are exactly 0.
-            let shift = max.map(|m| if m == f32::NEG_INFINITY { 0.0 } else { m });
-            // Each chunk's sums apart, then added to the rescaled total (as PyTorch's flash
-            // attention does): blocked summation, and measurably nearer PyTorch than adding
-            // every exp into the running total (full-size OWLv2 logits 2.0e-6 vs 2.3e-6).
-            let mut chunk_sums = [0.0f32; NR];
-            exp_columns(st, &shift, &mut chunk_sums);
-            let first = k0 == 0;
-            if first {
-                sums = chunk_sums;
-            } else {
-                // exp(-inf - max) = 0: the keys before were all hidden (their O^T and sum are 0).
-                let alpha: [f32; NR] = std::array::from_fn(|j| if before[j] == max[j] { 1.0 } else { math::exp(before[j] - shift[j]) });
-                for j in 0..NR {
-                    sums[j] = sums[j].mul_add(alpha[j], chunk_sums[j]);
-                }
-                if alpha.iter().any(|&a| a != 1.0) {
-                    for row in ot[..hd * NR].chunks_exact_mut(NR) {
-                        for (o, a) in row.iter_mut().zip(&alpha) {
-                            *o *= a;
+                let before = *max;
+                column_max(st, max);
+                // A query that has seen no visible key subtracts 0: its exps are exactly 0.
+                let shift = max.map(|m| if m == f32::NEG_INFINITY { 0.0 } else { m });
+                // Each chunk's sums apart, then added to the rescaled total (as PyTorch's flash
+                // attention does): blocked summation, and measurably nearer PyTorch than adding
+                // every exp into the running total (full-size OWLv2 logits 2.0e-6 vs 2.3e-6).
+                let mut chunk_sums = [0.0f32; NR];
+                exp_columns(st, &shift, &mut chunk_sums);
+                let first = k0 == 0;
+                if first {
+                    *sums = chunk_sums;
+                } else {
+                    // exp(-inf - max) = 0: the keys before were all hidden (their O^T and sum are 0).
+                    let alpha: [f32; NR] = std::array::from_fn(|j| if before[j] == max[j] { 1.0 } else { math::exp(before[j] - shift[j]) });
+                    for j in 0..NR {
+                        sums[j] = sums[j].mul_add(alpha[j], chunk_sums[j]);
+                    }
+                    if alpha.iter().any(|&a| a != 1.0) {
+                        for row in ot[..vd * NR].chunks_exact_mut(NR) {
+                            for (o, a) in row.iter_mut().zip(&alpha) {
+                                *o *= a;
+                            }
                         }
                     }
                 }
-            }
-            for p in 0..vp {
-                // SAFETY: panel p has nk * MR floats (kc from k0), the chunk's S^T kc * NR; O^T has vp * MR rows,
-                // of which this panel's min(MR, hd - p MR) hold head dimensions.
-                unsafe {
-                    tile(kernel, kc, vpan[(p * nk + k0) * MR..].as_ptr(), st.as_ptr(), ot[p * MR * NR..].as_mut_ptr(), NR, MR.min(hd - p * MR), NR, !first)
-                };
+                for p in 0..vp {
+                    // SAFETY: panel p has nk * MR floats (kc from k0), the chunk's S^T kc * NR; O^T has vp * MR rows,
+                    // of which this panel's min(MR, vd - p MR) hold value dimensions.
+                    unsafe {
+                        tile(kernel, kc, vpan[(p * nk + k0) * MR..].as_ptr(), st.as_ptr(), ot[p * MR * NR..].as_mut_ptr(), NR, MR.min(vd - p * MR), NR, !first)
+                    };
+                }
             }
         }
-        let inv = sums.map(|s| if s > 0.0 { 1.0 / s } else { 0.0 });
-        // SAFETY: rows (b, q0..q0 + nt) of out, columns h*hd..(h+1)*hd: inside out, and only this task writes them.
-        unsafe { unpack_ot(ot, hd, nt, &inv, out.0.add((b * nq + q0) * width + h * hd), width) };
+        for t in g0..g1 {
+            let (q0, i) = (t * NR, t - g0);
+            let inv = sums[i].map(|s| if s > 0.0 { 1.0 / s } else { 0.0 });
+            let ot = &sc.o_t.as_slice()[i * ot_len..][..ot_len];
+            // SAFETY: rows (b, q0..q0 + nt) of out, columns h*vd..(h+1)*vd: inside out, and only this task writes them.
+            unsafe { unpack_ot(ot, vd, NR.min(nq - q0), &inv, out.0.add((b * nq + q0) * width + h * vd), width) };
+        }
     }
 }
 
@@ -558,10 +683,10 @@ mod tests {
 
     use super::super::gemm::tests::rand;
 
-    /// f64 softmax attention on separate [B, H, N, hd] tensors.
+    /// f64 softmax attention on separate [B, H, N, hd] tensors (values [B, H, N, vd]).
     fn reference(s: Shape, q: &[f32], k: &[f32], v: &[f32], mask: Option<&dyn Fn(usize, usize, usize, usize) -> bool>, scale: f32) -> Vec<f32> {
-        let Shape { batch, heads, nq, nk, head_dim: hd } = s;
-        let mut out = vec![0.0f32; batch * nq * heads * hd];
+        let Shape { batch, heads, nq, nk, head_dim: hd, value_dim: vd } = s;
+        let mut out = vec![0.0f32; batch * nq * heads * vd];
         for b in 0..batch {
             for h in 0..heads {
                 for i in 0..nq {
@@ -581,9 +706,9 @@ mod tests {
                     }
                     let e: Vec<f64> = scores.iter().map(|s| s.map_or(0.0, |s| (s - max).exp())).collect();
                     let sum: f64 = e.iter().sum();
-                    for d in 0..hd {
-                        let o: f64 = (0..nk).map(|j| e[j] * v[((b * heads + h) * nk + j) * hd + d] as f64).sum();
-                        out[(b * nq + i) * heads * hd + h * hd + d] = (o / sum) as f32;
+                    for d in 0..vd {
+                        let o: f64 = (0..nk).map(|j| e[j] * v[((b * heads + h) * nk + j) * vd + d] as f64).sum();
+                        out[(b * nq + i) * heads * vd + h * vd + d] = (o / sum) as f32;
                     }
                 }
             }
@@ -597,7 +722,11 @@ mod tests {
     }
 
     fn bhnd(t: &[f32], s: Shape, n: usize) -> Heads<'_> {
-        Heads { data: t, offset: 0, batch_stride: s.heads * n * s.head_dim, token_stride: s.head_dim, head_stride: n * s.head_dim }
+        bhnd_width(t, s.heads, n, s.head_dim)
+    }
+
+    fn bhnd_width(t: &[f32], heads: usize, n: usize, width: usize) -> Heads<'_> {
+        Heads { data: t, offset: 0, batch_stride: heads * n * width, token_stride: width, head_stride: n * width }
     }
 
     fn init(v: Vec<MaybeUninit<f32>>) -> Vec<f32> {
@@ -621,7 +750,7 @@ mod tests {
     fn odd_shapes_match_a_reference() {
         for kernel in kernels() {
             for &(batch, heads, nq, nk, hd) in &[(1, 1, 1, 1, 1), (1, 1, 33, 17, 5), (2, 3, 31, 300, 16), (1, 2, 65, 64, 72), (3, 1, 7, 15, 64), (1, 1, 40, 600, 33)] {
-                let s = Shape { batch, heads, nq, nk, head_dim: hd };
+                let s = Shape::new(batch, heads, nq, nk, hd);
                 let q = rand(batch * heads * nq * hd, 1);
                 let k = rand(batch * heads * nk * hd, 2).iter().map(|x| x * 3.0).collect::<Vec<_>>();
                 let v = rand(batch * heads * nk * hd, 3);
@@ -634,13 +763,68 @@ mod tests {
         }
     }
 
+    /// Values narrower (and wider) than the keys, over several key chunks, and values that
+    /// every head shares (a head stride of 0), as a value projection folded past the softmax
+    /// reads them.
+    #[test]
+    fn values_of_another_width_and_shared_by_heads() {
+        for kernel in kernels() {
+            for &(batch, heads, nq, nk, hd, vd) in &[(1, 1, 37, 2 * KEYS + 5, 256, 64), (2, 2, 33, 300, 128, 70), (1, 3, 5, 40, 16, 33)] {
+                let s = Shape { batch, heads, nq, nk, head_dim: hd, value_dim: vd };
+                let q = rand(batch * heads * nq * hd, 21);
+                let k = rand(batch * heads * nk * hd, 22);
+                let shared = rand(batch * nk * vd, 23);
+                // The reference's per-head copy of the shared values.
+                let v: Vec<f32> = (0..batch * heads * nk * vd).map(|i| shared[(i / (heads * nk * vd)) * nk * vd + i % (nk * vd)]).collect();
+                let scale = 1.0 / (hd as f32).sqrt();
+                let want = reference(s, &q, &k, &v, None, scale);
+                let values = [bhnd_width(&v, heads, nk, vd), Heads { data: &shared, offset: 0, batch_stride: nk * vd, token_stride: vd, head_stride: 0 }];
+                for values in values {
+                    let mut out = vec![MaybeUninit::new(f32::NAN); batch * nq * heads * vd];
+                    attention_with(kernel, s, bhnd(&q, s, nq), bhnd(&k, s, nk), values, None, scale, &mut out);
+                    close(&init(out), &want, &format!("{kernel:?} {s:?} value head stride {}", values.head_stride));
+                }
+            }
+        }
+    }
+
+    /// Tile groups and shared packing only reorder work: every schedule gives the bits of
+    /// one tile at a time with per-head packing (the order before either existed).
+    #[test]
+    fn every_schedule_gives_the_same_bits() {
+        let kernel = Kernel::best();
+        for &(batch, heads, nq, nk, hd, vd) in &[(1, 1, 200, 3 * KEYS + 29, 64, 64), (2, 2, 97, KEYS + 3, 256, 64), (3, 1, 65, 40, 72, 72)] {
+            let s = Shape { batch, heads, nq, nk, head_dim: hd, value_dim: vd };
+            let q = rand(batch * heads * nq * hd, 31);
+            let k: Vec<f32> = rand(batch * heads * nk * hd, 32).iter().map(|x| x * 4.0).collect();
+            let v = rand(batch * heads * nk * vd, 33);
+            let hidden = |_b: usize, _h: usize, i: usize, j: usize| (i + 2 * j) % 7 == 0 || (i % 5 == 1 && j < KEYS + 3);
+            let flags = flags(batch, nq, nk, &hidden);
+            let mask = Mask { hidden: &flags, batch_stride: nq * nk, head_stride: 0, query_stride: nk };
+            let run = |schedule: Schedule, mask: Option<Mask>| {
+                let mut out = vec![MaybeUninit::new(f32::NAN); batch * nq * heads * vd];
+                attention_as(kernel, schedule, s, bhnd(&q, s, nq), bhnd(&k, s, nk), bhnd_width(&v, heads, nk, vd), mask, 0.125, &mut out);
+                init(out).iter().map(|x| x.to_bits()).collect::<Vec<_>>()
+            };
+            for mask in [None, Some(mask)] {
+                let want = run(Schedule { group: 1, shared: false }, mask);
+                for group in [2, 3, MAX_GROUP] {
+                    for shared in [false, true] {
+                        assert!(run(Schedule { group, shared }, mask) == want, "{s:?}: group {group}, shared {shared}, mask {}", mask.is_some());
+                    }
+                }
+                assert!(run(Schedule { group: 1, shared: true }, mask) == want, "{s:?}: shared packing");
+            }
+        }
+    }
+
     /// Keys over several chunks of the online softmax: scores that grow from chunk to chunk
     /// (every chunk rescales), queries whose first chunks are wholly hidden (their running
     /// max starts at -inf), queries that see only the first chunk, one that sees nothing.
     #[test]
     fn keys_over_several_chunks_with_masks() {
         let (batch, heads, nq, nk, hd) = (2, 3, 45, 3 * KEYS + 29, 64);
-        let s = Shape { batch, heads, nq, nk, head_dim: hd };
+        let s = Shape::new(batch, heads, nq, nk, hd);
         let q = rand(batch * heads * nq * hd, 11);
         // Key j's scale grows with j: the largest scores sit in the last chunks.
         let k: Vec<f32> = rand(batch * heads * nk * hd, 12).iter().enumerate().map(|(i, x)| x * (1.0 + 6.0 * ((i / hd) % nk) as f32 / nk as f32)).collect();
@@ -668,7 +852,7 @@ mod tests {
     fn fused_qkv_layout_and_masks() {
         // q, k, v side by side in [B, N, 3D], a causal mask plus hidden padding keys, one row fully hidden.
         let (batch, heads, n, hd) = (2, 4, 37, 16);
-        let s = Shape { batch, heads, nq: n, nk: n, head_dim: hd };
+        let s = Shape::new(batch, heads, n, n, hd);
         let d = heads * hd;
         let qkv = rand(batch * n * 3 * d, 7);
         let split = |c: usize| {
