@@ -6,8 +6,10 @@
 //!   embeddings (normalise, pool, score matrix inside the step): the same work
 //!   as the reference's step, to compare with `tools/bench_train.py` on the
 //!   same machine;
-//! - `from_tokens`: what `lastmeter train` runs per step (the embedding side is
-//!   computed once per dataset step, so a step starts from pooled tokens);
+//! - `from_tokens`: from pooled tokens (the embedding side computed once per dataset
+//!   step), the score matrices inside the step;
+//! - `from_scores`: what `lastmeter train` runs per step on flex (the score matrices are
+//!   computed once per sample before the first epoch: they depend on no weight);
 //! - `from_embeddings_burn`: `from_embeddings` with burn's ops and autodiff
 //!   (the path of every other device, and the CPU's before the hand-written
 //!   step of `src/train/step.rs`), for the speed-up in the same run.
@@ -58,6 +60,15 @@ fn bench(c: &mut Criterion) {
         b.iter(|| {
             let scores = model::scores(tc.clone(), tg.clone());
             let out = train_step_on(&mut params, &mut adam, boxes.clone(), scores, &labels).unwrap();
+            (out, to_host(params.tensors[13].clone()).unwrap())
+        })
+    });
+    // What `lastmeter train` runs per step on flex: the score matrices are computed once per
+    // sample before the first epoch.
+    let scores = model::scores(tc.clone(), tg.clone());
+    g.bench_function("released_b32_from_scores", |b| {
+        b.iter(|| {
+            let out = train_step_on(&mut params, &mut adam, boxes.clone(), scores.clone(), &labels).unwrap();
             (out, to_host(params.tensors[13].clone()).unwrap())
         })
     });

@@ -232,23 +232,40 @@ impl Report {
 
 /// Prepares `case`, runs it `warmup` times untimed and `runs` times timed.
 pub fn run(case: Case, device: &Device, runs: usize, warmup: usize) -> Result<Report> {
-    let t = Instant::now();
-    let mut f = prepare(case, device)?;
-    let prepare_ms = t.elapsed().as_secs_f64() * 1e3;
-    let mut finite = true;
-    let mut warmup_ms = Vec::with_capacity(warmup);
-    for _ in 0..warmup {
+    Ok(run_alternating(&[case], device, runs, warmup)?.remove(0))
+}
+
+/// Prepares every case (all held at once), warms each up `warmup` times, then times them in
+/// turn, `runs` rounds of one run each: the cases see the same minutes of a host whose speed
+/// drifts, which cases run one after the other do not. `peak_rss` is the process's, all cases
+/// loaded.
+pub fn run_alternating(cases: &[Case], device: &Device, runs: usize, warmup: usize) -> Result<Vec<Report>> {
+    let mut prepared = Vec::with_capacity(cases.len());
+    for &case in cases {
         let t = Instant::now();
-        finite &= f()?;
-        warmup_ms.push(t.elapsed().as_secs_f64() * 1e3);
+        let f = prepare(case, device)?;
+        let report = Report { case, runs_ms: Vec::with_capacity(runs), prepare_ms: t.elapsed().as_secs_f64() * 1e3, warmup_ms: Vec::new(), peak_rss: None, finite: true };
+        prepared.push((f, report));
     }
-    let mut runs_ms = Vec::with_capacity(runs);
+    let timed = |f: &mut Run, r: &mut Report| -> Result<f64> {
+        let t = Instant::now();
+        r.finite &= f()?;
+        Ok(t.elapsed().as_secs_f64() * 1e3)
+    };
+    for (f, r) in &mut prepared {
+        for _ in 0..warmup {
+            let ms = timed(f, r)?;
+            r.warmup_ms.push(ms);
+        }
+    }
     for _ in 0..runs {
-        let t = Instant::now();
-        finite &= f()?;
-        runs_ms.push(t.elapsed().as_secs_f64() * 1e3);
+        for (f, r) in &mut prepared {
+            let ms = timed(f, r)?;
+            r.runs_ms.push(ms);
+        }
     }
-    Ok(Report { case, runs_ms, prepare_ms, warmup_ms, peak_rss: peak_rss(), finite })
+    let rss = peak_rss();
+    Ok(prepared.into_iter().map(|(_, r)| Report { peak_rss: rss, ..r }).collect())
 }
 
 /// The process's peak resident set size (`VmHWM` of `/proc/self/status`), where Linux tells it.

@@ -250,6 +250,10 @@ enum Command {
         /// Untimed runs first.
         #[arg(long, default_value_t = 1)]
         warmup: usize,
+        /// Hold every case's models at once and time the cases in turn, one run each per
+        /// round, so that they share the host's minutes (for ratios between them).
+        #[arg(long)]
+        alternate: bool,
         #[command(flatten)]
         compute: ComputeArgs,
     },
@@ -547,13 +551,15 @@ fn run(cli: Cli) -> lastmeter::Result<()> {
             eprintln!("lastmeter serve: models loaded from {}; reading JSON lines on stdin", weights.display());
             lastmeter::serve::serve_stdio(&mut p).map(|_| ())
         }
-        Command::Bench { case, runs, warmup, compute } => {
+        Command::Bench { case, runs, warmup, alternate, compute } => {
             let device = compute.init()?;
-            for case in case {
-                let report = lastmeter::bench::run(case, &device, runs, warmup)?;
+            let emit = |report: lastmeter::bench::Report| {
                 let mut json = report.to_json();
                 json["device"] = compute.device.clone().into();
                 json["precision"] = format!("{:?}", compute.precision).to_lowercase().into();
+                if alternate {
+                    json["alternated"] = true.into();
+                }
                 if lastmeter::device::is_gpu(&device) {
                     json["adapter"] = lastmeter::device::describe(&device).into();
                     if let Some(m) = device.memory_pool_usage() {
@@ -563,6 +569,13 @@ fn run(cli: Cli) -> lastmeter::Result<()> {
                     }
                 }
                 println!("{json}");
+            };
+            if alternate {
+                lastmeter::bench::run_alternating(&case, &device, runs, warmup)?.into_iter().for_each(emit);
+            } else {
+                for case in case {
+                    emit(lastmeter::bench::run(case, &device, runs, warmup)?);
+                }
             }
             Ok(())
         }

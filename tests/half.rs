@@ -132,21 +132,26 @@ fn devices_reports_every_device_of_the_build() {
 }
 
 /// `lastmeter bench` takes several cases and prints one JSON line each, with the warm-up
-/// times kept (the first holds a GPU's shader compilation and autotune).
+/// times kept (the first holds a GPU's shader compilation and autotune); `--alternate` holds
+/// them all and times them in turn, with the same line per case.
 #[test]
 fn bench_runs_several_cases_in_one_process() {
-    let o = Command::new(env!("CARGO_BIN_EXE_lastmeter"))
-        .args(["bench", "decoder", "owlv2-text", "--runs", "2", "--warmup", "1", "--threads", "1"])
-        .output()
-        .unwrap();
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-    let lines: Vec<serde_json::Value> = String::from_utf8(o.stdout).unwrap().lines().map(|l| serde_json::from_str(l).unwrap()).collect();
-    assert_eq!(lines.len(), 2, "{lines:?}");
-    for (l, case) in lines.iter().zip(["decoder", "owlv2_text"]) {
-        assert_eq!(l["case"], case);
-        assert_eq!(l["runs_ms"].as_array().unwrap().len(), 2, "{l}");
-        assert_eq!(l["warmup_ms"].as_array().unwrap().len(), 1, "{l}");
-        assert!(l["median_ms"].as_f64().unwrap() > 0.0 && l["prepare_ms"].as_f64().unwrap() > 0.0, "{l}");
-        assert_eq!((l["device"].as_str(), l["precision"].as_str()), (Some("cpu"), Some("f32")), "{l}");
+    for alternate in [false, true] {
+        let mut args = vec!["bench", "decoder", "owlv2-text", "--runs", "2", "--warmup", "1", "--threads", "1"];
+        if alternate {
+            args.push("--alternate");
+        }
+        let o = Command::new(env!("CARGO_BIN_EXE_lastmeter")).args(&args).output().unwrap();
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        let lines: Vec<serde_json::Value> = String::from_utf8(o.stdout).unwrap().lines().map(|l| serde_json::from_str(l).unwrap()).collect();
+        assert_eq!(lines.len(), 2, "{lines:?}");
+        for (l, case) in lines.iter().zip(["decoder", "owlv2_text"]) {
+            assert_eq!(l["case"], case);
+            assert_eq!(l["runs_ms"].as_array().unwrap().len(), 2, "{l}");
+            assert_eq!(l["warmup_ms"].as_array().unwrap().len(), 1, "{l}");
+            assert!(l["median_ms"].as_f64().unwrap() > 0.0 && l["prepare_ms"].as_f64().unwrap() > 0.0, "{l}");
+            assert_eq!((l["device"].as_str(), l["precision"].as_str()), (Some("cpu"), Some("f32")), "{l}");
+            assert_eq!(l.get("alternated").is_some(), alternate, "{l}");
+        }
     }
 }

@@ -6,6 +6,7 @@
 //! read once, a chunk of steps at a time, to compute the tokens.
 
 use burn::tensor::{Device, Tensor};
+use rayon::prelude::*;
 
 use super::emb::{EmbDir, GoalRef, Rows, Sample};
 use super::model;
@@ -103,6 +104,47 @@ impl Prepared {
         Ok(Prepared { datasets, tokens, t: pool * pool, c: shape[0] })
     }
 
+    /// The tokens of sample `s`'s current step and of its goal, `[T, C]` each.
+    fn sample_tokens(&self, s: Sample) -> (&[f32], &[f32]) {
+        let tc = self.t * self.c;
+        let tok = &self.tokens[s.dataset as usize];
+        let ttok = &tok.trajectories[s.trajectory as usize];
+        let t = s.step as usize;
+        let goal = match s.goal {
+            GoalRef::Step(g) => &ttok[g as usize * tc..(g as usize + 1) * tc],
+            GoalRef::Real => &tok.goal[..],
+        };
+        (&ttok[t * tc..(t + 1) * tc], goal)
+    }
+
+    /// The flattened score matrix `[T²]` of every sample of `samples`, in order, computed once
+    /// (it depends on no weight): the training step on the flex device reads its batches from
+    /// here instead of multiplying the tokens again every epoch, bit for bit the matrices
+    /// [`super::tokens::scores`] gives per batch (16 KiB a sample at the released size).
+    pub fn sample_scores(&self, samples: &[Sample]) -> Vec<f32> {
+        let tt = self.t * self.t;
+        let mut out = vec![0.0f32; samples.len() * tt];
+        out.par_chunks_mut(SCORE_CHUNK * tt).zip(samples.par_chunks(SCORE_CHUNK)).for_each(|(o, chunk)| {
+            for (o, &s) in o.chunks_exact_mut(tt).zip(chunk) {
+                let (cur, goal) = self.sample_tokens(s);
+                o.copy_from_slice(&super::tokens::scores(cur, goal, 1, self.t, self.c));
+            }
+        });
+        out
+    }
+
+    /// Appends sample `s`'s current and goal boxes to `boxes`; returns its label.
+    fn push_boxes(&self, s: Sample, boxes: &mut Vec<f32>) -> [u8; 3] {
+        let ds = &self.datasets[s.dataset as usize];
+        let traj = &ds.trajectories[s.trajectory as usize];
+        boxes.extend_from_slice(&traj.boxes[s.step as usize]);
+        match s.goal {
+            GoalRef::Step(g) => boxes.extend_from_slice(&traj.boxes[g as usize]),
+            GoalRef::Real => boxes.extend_from_slice(&ds.goal_box),
+        }
+        traj.actions[s.step as usize]
+    }
+
     /// Host data of the samples `idx` of `samples`.
     pub fn batch(&self, samples: &[Sample], idx: &[u32]) -> Batch {
         let tc = self.t * self.c;
@@ -110,26 +152,29 @@ impl Prepared {
         let mut b = Batch { n, boxes: Vec::with_capacity(n * 8), current: Vec::with_capacity(n * tc), goal: Vec::with_capacity(n * tc), labels: Vec::with_capacity(n) };
         for &i in idx {
             let s = samples[i as usize];
-            let ds = &self.datasets[s.dataset as usize];
-            let tok = &self.tokens[s.dataset as usize];
-            let traj = &ds.trajectories[s.trajectory as usize];
-            let ttok = &tok.trajectories[s.trajectory as usize];
-            let t = s.step as usize;
-            b.boxes.extend_from_slice(&traj.boxes[t]);
-            match s.goal {
-                GoalRef::Step(g) => b.boxes.extend_from_slice(&traj.boxes[g as usize]),
-                GoalRef::Real => b.boxes.extend_from_slice(&ds.goal_box),
-            }
-            b.current.extend_from_slice(&ttok[t * tc..(t + 1) * tc]);
-            match s.goal {
-                GoalRef::Step(g) => b.goal.extend_from_slice(&ttok[g as usize * tc..(g as usize + 1) * tc]),
-                GoalRef::Real => b.goal.extend_from_slice(&tok.goal),
-            }
-            b.labels.push(traj.actions[t]);
+            b.labels.push(self.push_boxes(s, &mut b.boxes));
+            let (cur, goal) = self.sample_tokens(s);
+            b.current.extend_from_slice(cur);
+            b.goal.extend_from_slice(goal);
         }
         b
     }
+
+    /// Boxes `[n, 8]`, score matrices `[n, T²]` (rows of `scores`, [`Self::sample_scores`] of
+    /// `samples`) and labels of the samples `idx`.
+    pub fn scored_batch(&self, samples: &[Sample], scores: &[f32], idx: &[u32]) -> (Vec<f32>, Vec<f32>, Vec<[u8; 3]>) {
+        let tt = self.t * self.t;
+        let (mut boxes, mut s, mut labels) = (Vec::with_capacity(idx.len() * 8), Vec::with_capacity(idx.len() * tt), Vec::with_capacity(idx.len()));
+        for &i in idx {
+            labels.push(self.push_boxes(samples[i as usize], &mut boxes));
+            s.extend_from_slice(&scores[i as usize * tt..][..tt]);
+        }
+        (boxes, s, labels)
+    }
 }
+
+/// Samples per task of [`Prepared::sample_scores`].
+const SCORE_CHUNK: usize = 64;
 
 /// One batch on the host.
 #[derive(Debug, Clone)]

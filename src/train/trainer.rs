@@ -384,6 +384,8 @@ pub fn train(opts: &TrainOptions, device: &Device) -> Result<TrainOutcome> {
     let pb = bar(steps as u64, opts.progress, "preparing tokens [{bar:30}] {pos}/{len} steps, ETA {eta}");
     let prep = Prepared::new(train_sets, pool, device, |n| pb.inc(n as u64))?;
     let val_prep = Prepared::new(vec![val_set], pool, device, |n| pb.inc(n as u64))?;
+    // On the flex fast path each sample's score matrix is computed once here, not once an epoch.
+    let train_scores = super::tokens::serves(device).then(|| prep.sample_scores(&train_samples));
     pb.finish_and_clear();
 
     let n = train_samples.len();
@@ -412,14 +414,24 @@ pub fn train(opts: &TrainOptions, device: &Device) -> Result<TrainOutcome> {
         for bi in meta.batch..nb {
             let lo = bi as usize * opts.batch_size;
             let idx = &order[lo..(lo + opts.batch_size).min(n)];
-            let batch = prep.batch(&train_samples, idx);
-            let (loss, pred) = train_step(&mut params, &mut adam, &batch, prep.t, prep.c, device)?;
+            let (loss, pred, labels) = match &train_scores {
+                Some(scores) => {
+                    let (boxes, s, labels) = prep.scored_batch(&train_samples, scores, idx);
+                    let (loss, pred) = super::step::train_step(&mut params, &mut adam, &boxes, &s, &labels)?;
+                    (loss, pred, labels)
+                }
+                None => {
+                    let batch = prep.batch(&train_samples, idx);
+                    let (loss, pred) = train_step(&mut params, &mut adam, &batch, prep.t, prep.c, device)?;
+                    (loss, pred, batch.labels)
+                }
+            };
             if !loss.is_finite() {
                 return Err(Error::Input(format!("train: the loss became {loss} at epoch {} batch {}", epoch + 1, bi + 1)));
             }
             outcome.step_losses.push(loss);
             running += loss;
-            counts.add(&pred, &batch.labels);
+            counts.add(&pred, &labels);
             batches_run += 1;
             pb.inc(1);
             let rate = (batches_run as f64 * opts.batch_size as f64) / started.elapsed().as_secs_f64().max(1e-9);

@@ -101,6 +101,8 @@ struct RopeAttention {
 
 /// How the values reach the output.
 #[derive(Debug)]
+// One per attention layer: the variants' sizes do not matter.
+#[allow(clippy::large_enum_variant)]
 enum Values {
     /// `o_proj(attention(q, k, v_proj(value)))`, as transformers computes it.
     Projected { v_proj: Linear, o_proj: Linear },
@@ -324,11 +326,11 @@ mod tests {
             .collect();
         // transformers' order: values projected, weighted, concatenated, projected out.
         let mut attended = vec![0.0f64; inner];
-        for h in 0..heads {
+        for (h, ph) in p.iter().enumerate() {
             for d in 0..hd {
                 let row = h * hd + d;
                 attended[row] = (0..nk)
-                    .map(|j| p[h][j] * (v_b[row] as f64 + (0..kv_in).map(|i| v_w[row * kv_in + i] as f64 * memory[j * kv_in + i] as f64).sum::<f64>()))
+                    .map(|j| ph[j] * (v_b[row] as f64 + (0..kv_in).map(|i| v_w[row * kv_in + i] as f64 * memory[j * kv_in + i] as f64).sum::<f64>()))
                     .sum();
             }
         }

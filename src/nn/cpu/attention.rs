@@ -9,7 +9,9 @@
 //! and `S^T` itself is already the packed B operand of `O^T = V^T P^T`. Keys
 //! go by chunks of `KEYS` (16 micro-tile rows, `16 * MR`) with an online softmax (a running max per query;
 //! the sums and `O^T` rescale when it grows), so that a chunk's scores never
-//! leave L1; the micro-kernel is the GEMM's.
+//! leave L1; the micro-kernel is the GEMM's. Query tiles take each chunk in groups
+//! (`tile_group`), so that one read of a chunk's panels serves several tiles; values may be
+//! narrower than queries and keys ([`Shape::value_dim`]).
 
 use std::cell::RefCell;
 use std::mem::MaybeUninit;
@@ -798,7 +800,7 @@ mod tests {
             let q = rand(batch * heads * nq * hd, 31);
             let k: Vec<f32> = rand(batch * heads * nk * hd, 32).iter().map(|x| x * 4.0).collect();
             let v = rand(batch * heads * nk * vd, 33);
-            let hidden = |_b: usize, _h: usize, i: usize, j: usize| (i + 2 * j) % 7 == 0 || (i % 5 == 1 && j < KEYS + 3);
+            let hidden = |_b: usize, _h: usize, i: usize, j: usize| (i + 2 * j).is_multiple_of(7) || (i % 5 == 1 && j < KEYS + 3);
             let flags = flags(batch, nq, nk, &hidden);
             let mask = Mask { hidden: &flags, batch_stride: nq * nk, head_stride: 0, query_stride: nk };
             let run = |schedule: Schedule, mask: Option<Mask>| {
