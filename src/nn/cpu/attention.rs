@@ -349,11 +349,11 @@ fn head(
                 let ot = &mut sc.o_t.as_mut_slice()[i * ot_len..][..ot_len];
                 let st = &mut sc.s_t.as_mut_slice()[..kc * NR];
                 let (max, sums) = (&mut max[i], &mut sums[i]);
-                for (i, p) in (k0 / MR..(k0 + kc).div_ceil(MR)).enumerate() {
+                for (r, p) in (k0 / MR..(k0 + kc).div_ceil(MR)).enumerate() {
                     let rows = MR.min(k0 + kc - p * MR);
-                    // SAFETY: panel p holds hd * MR floats, the Q^T tile hd * NR; rows i*MR.. of the chunk's S^T
+                    // SAFETY: panel p holds hd * MR floats, the Q^T tile hd * NR; rows r*MR.. of the chunk's S^T
                     // (`rows` of them, the chunk's last key at most) are in the buffer.
-                    unsafe { tile(kernel, hd, kpan[p * hd * MR..].as_ptr(), qt.as_ptr(), st[i * MR * NR..].as_mut_ptr(), NR, rows, NR, false) };
+                    unsafe { tile(kernel, hd, kpan[p * hd * MR..].as_ptr(), qt.as_ptr(), st[r * MR * NR..].as_mut_ptr(), NR, rows, NR, false) };
                 }
                 if let Some(m) = mask {
                     for j in 0..nt {
