@@ -103,23 +103,25 @@ fn scheduler_matches_torch() {
     assert!(exp["distinct_lrs"].as_array().unwrap().len() >= 10);
 }
 
-/// The score matrices `train` computes once per sample on flex are the bits the per-batch
-/// product of the tokens gives, and a scored batch carries the batch's boxes and labels.
+/// The score matrices `train` computes once per sample on flex (each trajectory's as its
+/// tokens are made, those tokens then dropped) are the bits the per-batch product of the
+/// tokens gives, in the sample list's order, and a scored batch carries the batch's boxes and
+/// labels.
 #[test]
 fn cached_score_matrices_are_the_per_batch_products() {
     let exp = json(&root().join("loop").join("expected.json"));
-    let sets: Vec<EmbDir> = ["emb_a", "emb_b"].iter().map(|d| EmbDir::open(root().join(d)).unwrap()).collect();
-    let samples = emb::samples(&sets);
+    let open = || -> Vec<EmbDir> { ["emb_a", "emb_b"].iter().map(|d| EmbDir::open(root().join(d)).unwrap()).collect() };
+    let samples = emb::samples(&open());
     let pool = exp["config"]["pool_size"].as_u64().unwrap() as usize;
-    let prep = Prepared::new(sets, pool, &cpu(), |_| {}).unwrap();
-    let cached = prep.sample_scores(&samples);
+    let prep = Prepared::new(open(), pool, &cpu(), |_| {}).unwrap();
+    let (scored, cached) = Prepared::scored(open(), pool, &cpu(), |_| {}).unwrap();
     assert_eq!(cached.len(), samples.len() * prep.t * prep.t);
     // Batches in another order than the samples', as a shuffled epoch takes them.
     let idx: Vec<u32> = (0..samples.len() as u32).rev().collect();
     for chunk in idx.chunks(5) {
         let b = prep.batch(&samples, chunk);
         let want = tokens::scores(&b.current, &b.goal, b.n, prep.t, prep.c);
-        let (boxes, got, labels) = prep.scored_batch(&samples, &cached, chunk);
+        let (boxes, got, labels) = scored.scored_batch(&samples, &cached, chunk);
         assert!(got.iter().map(|x| x.to_bits()).eq(want.iter().map(|x| x.to_bits())), "samples {chunk:?}");
         assert_eq!((boxes, labels), (b.boxes, b.labels));
     }

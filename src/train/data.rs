@@ -70,7 +70,24 @@ fn tokens_of(rows: impl Iterator<Item = Result<Vec<f32>>>, shape: [usize; 3], po
 impl Prepared {
     /// Computes the tokens of every step of `datasets` (all with the same embedding shape);
     /// `progress` is called with the number of steps done after each trajectory.
-    pub fn new(datasets: Vec<EmbDir>, pool: usize, device: &Device, mut progress: impl FnMut(usize)) -> Result<Self> {
+    pub fn new(datasets: Vec<EmbDir>, pool: usize, device: &Device, progress: impl FnMut(usize)) -> Result<Self> {
+        Self::build(datasets, pool, device, progress, None)
+    }
+
+    /// The score matrix `[T²]` of every sample of [`super::emb::samples`]`(datasets)`, in that
+    /// order, for the training step on the flex device, which reads its batches from them: they
+    /// depend on no weight, so they are computed once, not once an epoch. Each trajectory's are
+    /// computed as soon as its tokens are, and those tokens are then dropped (the goal's stay):
+    /// the run holds 16 KiB a sample at the released size instead of 256 KiB a step of tokens.
+    /// The bits are those [`super::tokens::scores`] gives per batch. The returned preparation
+    /// has boxes and labels for [`Self::scored_batch`], but no tokens for [`Self::batch`].
+    pub fn scored(datasets: Vec<EmbDir>, pool: usize, device: &Device, progress: impl FnMut(usize)) -> Result<(Self, Vec<f32>)> {
+        let mut scores = Vec::new();
+        let prep = Self::build(datasets, pool, device, progress, Some(&mut scores))?;
+        Ok((prep, scores))
+    }
+
+    fn build(datasets: Vec<EmbDir>, pool: usize, device: &Device, mut progress: impl FnMut(usize), mut scores: Option<&mut Vec<f32>>) -> Result<Self> {
         let shape = datasets.first().ok_or_else(|| Error::Input("no datasets".into()))?.embedding_shape;
         for d in &datasets {
             if d.embedding_shape != shape {
@@ -83,6 +100,7 @@ impl Prepared {
                 )));
             }
         }
+        let (t, c) = (pool * pool, shape[0]);
         let mut tokens = Vec::with_capacity(datasets.len());
         let mut datasets = datasets;
         for d in &mut datasets {
@@ -93,15 +111,22 @@ impl Prepared {
                     let mut row = vec![0.0; shape.iter().product()];
                     traj.read_checked(i, &mut row).map(|()| row)
                 });
-                trajectories.push(tokens_of(rows, shape, pool, device)?);
+                let steps = tokens_of(rows, shape, pool, device)?;
                 // The raw embeddings are not needed any more: unmap them at once, so that the
                 // pages read stop counting in this process's memory (one trajectory mapped at a time).
                 traj.embeddings = Rows::from_f32(Vec::new(), 0, traj.embeddings.len());
                 progress(traj.steps());
+                match scores.as_deref_mut() {
+                    Some(out) => {
+                        trajectory_scores(&steps, &goal, traj.steps(), t, c, out);
+                        trajectories.push(Vec::new());
+                    }
+                    None => trajectories.push(steps),
+                }
             }
             tokens.push(DatasetTokens { goal, trajectories });
         }
-        Ok(Prepared { datasets, tokens, t: pool * pool, c: shape[0] })
+        Ok(Prepared { datasets, tokens, t, c })
     }
 
     /// The tokens of sample `s`'s current step and of its goal, `[T, C]` each.
@@ -109,28 +134,13 @@ impl Prepared {
         let tc = self.t * self.c;
         let tok = &self.tokens[s.dataset as usize];
         let ttok = &tok.trajectories[s.trajectory as usize];
+        assert!(!ttok.is_empty(), "Prepared::batch on a preparation whose step tokens were dropped (Prepared::scored)");
         let t = s.step as usize;
         let goal = match s.goal {
             GoalRef::Step(g) => &ttok[g as usize * tc..(g as usize + 1) * tc],
             GoalRef::Real => &tok.goal[..],
         };
         (&ttok[t * tc..(t + 1) * tc], goal)
-    }
-
-    /// The flattened score matrix `[T²]` of every sample of `samples`, in order, computed once
-    /// (it depends on no weight): the training step on the flex device reads its batches from
-    /// here instead of multiplying the tokens again every epoch, bit for bit the matrices
-    /// [`super::tokens::scores`] gives per batch (16 KiB a sample at the released size).
-    pub fn sample_scores(&self, samples: &[Sample]) -> Vec<f32> {
-        let tt = self.t * self.t;
-        let mut out = vec![0.0f32; samples.len() * tt];
-        out.par_chunks_mut(SCORE_CHUNK * tt).zip(samples.par_chunks(SCORE_CHUNK)).for_each(|(o, chunk)| {
-            for (o, &s) in o.chunks_exact_mut(tt).zip(chunk) {
-                let (cur, goal) = self.sample_tokens(s);
-                o.copy_from_slice(&super::tokens::scores(cur, goal, 1, self.t, self.c));
-            }
-        });
-        out
     }
 
     /// Appends sample `s`'s current and goal boxes to `boxes`; returns its label.
@@ -160,7 +170,7 @@ impl Prepared {
         b
     }
 
-    /// Boxes `[n, 8]`, score matrices `[n, T²]` (rows of `scores`, [`Self::sample_scores`] of
+    /// Boxes `[n, 8]`, score matrices `[n, T²]` (rows of `scores`, [`Self::scored`]'s for
     /// `samples`) and labels of the samples `idx`.
     pub fn scored_batch(&self, samples: &[Sample], scores: &[f32], idx: &[u32]) -> (Vec<f32>, Vec<f32>, Vec<[u8; 3]>) {
         let tt = self.t * self.t;
@@ -173,8 +183,19 @@ impl Prepared {
     }
 }
 
-/// Samples per task of [`Prepared::sample_scores`].
-const SCORE_CHUNK: usize = 64;
+/// Appends the score matrices of one trajectory's samples, in [`super::emb::samples`]'s order
+/// (for each step, every later step as the goal, then the real goal), from its step tokens
+/// `[steps, T, C]` and the goal's `[T, C]`.
+fn trajectory_scores(steps: &[f32], goal: &[f32], n: usize, t: usize, c: usize, out: &mut Vec<f32>) {
+    let (tc, tt) = (t * c, t * t);
+    let pairs: Vec<(usize, Option<usize>)> = (0..n).flat_map(|s| (s + 1..n).map(move |g| (s, Some(g))).chain(std::iter::once((s, None)))).collect();
+    let start = out.len();
+    out.resize(start + pairs.len() * tt, 0.0);
+    out[start..].par_chunks_mut(tt).zip(pairs.par_iter()).for_each(|(o, &(s, g))| {
+        let goal = g.map_or(goal, |g| &steps[g * tc..(g + 1) * tc]);
+        o.copy_from_slice(&super::tokens::scores(&steps[s * tc..(s + 1) * tc], goal, 1, t, c));
+    });
+}
 
 /// One batch on the host.
 #[derive(Debug, Clone)]

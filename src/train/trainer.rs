@@ -382,10 +382,19 @@ pub fn train(opts: &TrainOptions, device: &Device) -> Result<TrainOutcome> {
     let pool = params.config.pool_size;
     let steps: usize = train_sets.iter().map(EmbDir::steps).sum::<usize>() + val_set.steps();
     let pb = bar(steps as u64, opts.progress, "preparing tokens [{bar:30}] {pos}/{len} steps, ETA {eta}");
-    let prep = Prepared::new(train_sets, pool, device, |n| pb.inc(n as u64))?;
-    let val_prep = Prepared::new(vec![val_set], pool, device, |n| pb.inc(n as u64))?;
     // On the flex fast path each sample's score matrix is computed once here, not once an epoch.
-    let train_scores = super::tokens::serves(device).then(|| prep.sample_scores(&train_samples));
+    let (prep, train_scores) = if super::tokens::serves(device) {
+        let (prep, scores) = Prepared::scored(train_sets, pool, device, |n| pb.inc(n as u64))?;
+        (prep, Some(scores))
+    } else {
+        (Prepared::new(train_sets, pool, device, |n| pb.inc(n as u64))?, None)
+    };
+    if let Some(s) = &train_scores
+        && s.len() != train_samples.len() * prep.t * prep.t
+    {
+        return Err(Error::Backend(format!("train: {} score values for {} samples", s.len(), train_samples.len())));
+    }
+    let val_prep = Prepared::new(vec![val_set], pool, device, |n| pb.inc(n as u64))?;
     pb.finish_and_clear();
 
     let n = train_samples.len();
