@@ -193,7 +193,7 @@ fn trajectory_scores(steps: &[f32], goal: &[f32], n: usize, t: usize, c: usize, 
     out.resize(start + pairs.len() * tt, 0.0);
     out[start..].par_chunks_mut(tt).zip(pairs.par_iter()).for_each(|(o, &(s, g))| {
         let goal = g.map_or(goal, |g| &steps[g * tc..(g + 1) * tc]);
-        o.copy_from_slice(&super::tokens::scores(&steps[s * tc..(s + 1) * tc], goal, 1, t, c));
+        super::tokens::score_into(&steps[s * tc..(s + 1) * tc], goal, t, c, o);
     });
 }
 

@@ -19,11 +19,14 @@ pub fn serves(device: &burn::tensor::Device) -> bool {
 pub fn scores(current: &[f32], goal: &[f32], b: usize, t: usize, c: usize) -> Vec<f32> {
     assert!(current.len() == b * t * c && goal.len() == b * t * c, "scores: {} and {} values for [{b}, {t}, {c}]", current.len(), goal.len());
     let mut out = vec![0.0f32; b * t * t];
-    out.par_chunks_mut(t * t).enumerate().for_each(|(i, s)| {
-        let (x, y) = (&current[i * t * c..(i + 1) * t * c], &goal[i * t * c..(i + 1) * t * c]);
-        matmul(t, t, c, Mat::rows(x, c), Mat::t(y, c), s, t, false, false);
-    });
+    out.par_chunks_mut(t * t).enumerate().for_each(|(i, s)| score_into(&current[i * t * c..(i + 1) * t * c], &goal[i * t * c..(i + 1) * t * c], t, c, s));
     out
+}
+
+/// One sample's score matrix `out` `[T, T]` = `current · goalᵀ` of tokens `[T, C]` (what
+/// [`scores`] computes for each sample of a batch).
+pub fn score_into(current: &[f32], goal: &[f32], t: usize, c: usize, out: &mut [f32]) {
+    matmul(t, t, c, Mat::rows(current, c), Mat::t(goal, c), out, t, false, false);
 }
 
 /// The embedding side of the decoder on host embeddings `[n, C, H, W]`:

@@ -124,6 +124,8 @@ pub fn attention_with(kernel: Kernel, s: Shape, q: Heads, k: Heads, v: Heads, ma
 struct Schedule {
     /// Query tiles that go through the keys together ([`tile_group`]).
     group: usize,
+    /// Whether the work is worth the thread pool (else it runs on the calling thread).
+    parallel: bool,
     /// Whether each head's keys and values are packed once by every thread, its query tiles
     /// then split between them (few heads), rather than one task per head packing its own.
     shared: bool,
@@ -133,8 +135,8 @@ impl Schedule {
     fn best(s: Shape) -> Self {
         let threads = rayon::current_num_threads();
         let flops = (s.nq * s.nk * (s.head_dim + s.value_dim) * s.batch * s.heads) as u64 * 2;
-        let shared = threads > 1 && flops >= 1 << 20 && s.batch * s.heads < 2 * threads;
-        Schedule { group: tile_group(s.head_dim, s.value_dim), shared }
+        let parallel = threads > 1 && flops >= 1 << 20;
+        Schedule { group: tile_group(s.head_dim, s.value_dim), parallel, shared: parallel && s.batch * s.heads < 2 * threads }
     }
 }
 
@@ -162,8 +164,6 @@ fn attention_as(kernel: Kernel, schedule: Schedule, s: Shape, q: Heads, k: Heads
     let tiles = nq.div_ceil(NR);
     let units = batch * heads;
     let threads = rayon::current_num_threads();
-    let flops = (nq * nk * (hd + vd) * units) as u64 * 2;
-    let parallel = threads > 1 && flops >= 1 << 20;
     let op = SendPtr(out.as_mut_ptr().cast());
     let (kp, vp) = (nk.div_ceil(MR), vd.div_ceil(MR));
     let (k_len, v_len) = (kp * hd * MR, vp * nk * MR);
@@ -183,7 +183,7 @@ fn attention_as(kernel: Kernel, schedule: Schedule, s: Shape, q: Heads, k: Heads
                 head(kernel, s, b, h, 0..tiles, group, &q, panels, mask.as_ref(), scale, op, &mut sc.tiles);
             })
         };
-        if parallel && units > 1 {
+        if schedule.parallel && units > 1 {
             (0..units).into_par_iter().for_each(work);
         } else {
             (0..units).for_each(work);
@@ -809,13 +809,13 @@ mod tests {
                 init(out).iter().map(|x| x.to_bits()).collect::<Vec<_>>()
             };
             for mask in [None, Some(mask)] {
-                let want = run(Schedule { group: 1, shared: false }, mask);
+                let want = run(Schedule { group: 1, parallel: false, shared: false }, mask);
                 for group in [2, 3, MAX_GROUP] {
                     for shared in [false, true] {
-                        assert!(run(Schedule { group, shared }, mask) == want, "{s:?}: group {group}, shared {shared}, mask {}", mask.is_some());
+                        assert!(run(Schedule { group, parallel: true, shared }, mask) == want, "{s:?}: group {group}, shared {shared}, mask {}", mask.is_some());
                     }
                 }
-                assert!(run(Schedule { group: 1, shared: true }, mask) == want, "{s:?}: shared packing");
+                assert!(run(Schedule { group: 1, parallel: true, shared: true }, mask) == want, "{s:?}: shared packing");
             }
         }
     }
