@@ -28,7 +28,10 @@ use lastmeter::checkpoint::{random_file, to_device, to_host};
 use lastmeter::models::decoder::DecoderConfig;
 use lastmeter::train::adam::Adam;
 use lastmeter::train::model::{self, Params};
+use lastmeter::nn::cpu::View;
+use lastmeter::train::step::HostStep;
 use lastmeter::train::trainer::{train_step_burn, train_step_on};
+use burn::tensor::Tensor;
 
 const B: usize = 32;
 
@@ -45,33 +48,30 @@ fn bench(c: &mut Criterion) {
     let boxes = to_device(boxes, [B, 8], &device);
     let labels: Vec<[u8; 3]> = (0..B).map(|i| [(i % 3) as u8, ((i / 3) % 3) as u8, ((i / 9) % 3) as u8]).collect();
     let p = config.pool_size;
+    // On AVX2 + FMA, what `lastmeter train` holds for a whole run: the parameters and moments
+    // tiled once (elsewhere the row-major step).
+    let mut host = HostStep::new(&params, &adam).ok();
+    let mut step = |params: &mut Params, adam: &mut Adam, scores: Tensor<2>| match &mut host {
+        Some(h) => {
+            let (b, s) = (View::of(boxes.clone()), View::of(scores));
+            h.step(adam, b.data(), s.data(), &labels).unwrap()
+        }
+        None => train_step_on(params, adam, boxes.clone(), scores, &labels).unwrap(),
+    };
     let mut g = c.benchmark_group("train_step");
     g.sample_size(20);
     g.bench_function("released_b32_from_embeddings", |b| {
         b.iter(|| {
             let scores = model::scores(model::tokens(cur.clone(), p), model::tokens(goal.clone(), p));
-            let out = train_step_on(&mut params, &mut adam, boxes.clone(), scores, &labels).unwrap();
-            // The updated weights read back: the whole step has run.
-            (out, to_host(params.tensors[13].clone()).unwrap())
+            step(&mut params, &mut adam, scores)
         })
     });
     let (tc, tg) = (model::tokens(cur.clone(), p), model::tokens(goal.clone(), p));
-    g.bench_function("released_b32_from_tokens", |b| {
-        b.iter(|| {
-            let scores = model::scores(tc.clone(), tg.clone());
-            let out = train_step_on(&mut params, &mut adam, boxes.clone(), scores, &labels).unwrap();
-            (out, to_host(params.tensors[13].clone()).unwrap())
-        })
-    });
+    g.bench_function("released_b32_from_tokens", |b| b.iter(|| step(&mut params, &mut adam, model::scores(tc.clone(), tg.clone()))));
     // What `lastmeter train` runs per step on flex: the score matrices are computed once per
     // sample before the first epoch.
     let scores = model::scores(tc.clone(), tg.clone());
-    g.bench_function("released_b32_from_scores", |b| {
-        b.iter(|| {
-            let out = train_step_on(&mut params, &mut adam, boxes.clone(), scores.clone(), &labels).unwrap();
-            (out, to_host(params.tensors[13].clone()).unwrap())
-        })
-    });
+    g.bench_function("released_b32_from_scores", |b| b.iter(|| step(&mut params, &mut adam, scores.clone())));
     g.bench_function("released_b32_from_embeddings_burn", |b| {
         b.iter(|| {
             let scores = model::scores_burn(model::tokens_burn(cur.clone(), p), model::tokens_burn(goal.clone(), p));
@@ -136,36 +136,43 @@ fn machine(c: &mut Criterion) {
     g.finish();
 }
 
-/// The thin-batch kernels of `nn::cpu::thin` alone on the released trunk's widest layer
-/// (`[32, 8192] x [8192, 1024]`), in flops: the forward, and the backward (dX of the box half,
-/// dW, and Adam's update of the weight through the kernel's callback), beside the `gemm`
-/// crate's forward on the same shapes.
+/// The thin-batch kernels of `nn::cpu::thin` alone on the released decoder's layer shapes (the
+/// trunk's widest, `[32, 8192] x [8192, 1024]` with dX of its box half; a hidden layer,
+/// `[32, 1024] x [1024, 1024]`; the box MLP's second, `[32, 512] x [512, 4096]`), the weight
+/// tiled, in flops: the forward, and the backward (dX, dW, and Adam's update of the weight and
+/// its moments in place), beside the `gemm` crate's forward on the widest (row-major).
 fn layers(c: &mut Criterion) {
-    use lastmeter::nn::cpu::{adam::adam_apply, strided, thin};
+    use lastmeter::nn::cpu::{strided, thin};
     if !thin::available() {
         return;
     }
-    let (m, k, n) = (B, 8192, 1024);
-    let x: Vec<f32> = (0..m * k).map(|i| ((i * 7919) % 1000) as f32 * 1e-3 - 0.5).collect();
-    let dy: Vec<f32> = (0..m * n).map(|i| ((i * 104_729) % 1000) as f32 * 1e-6 - 5e-4).collect();
-    let mut w: Vec<f32> = (0..k * n).map(|i| ((i * 15_485_863) % 1000) as f32 * 1e-5 - 5e-3).collect();
-    let (mut wm, mut wv) = (vec![0f32; k * n], vec![0f32; k * n]);
-    let bias = vec![0.1f32; n];
-    let mut y = vec![0f32; m * n];
-    let mut dxt = vec![0f32; k / 2 * m];
-    let consts = lastmeter::train::adam::adam_consts(1e-4, 1);
-    let mut g = c.benchmark_group("layer_32x8192x1024");
-    g.sample_size(20);
-    g.throughput(Throughput::Elements((2 * m * k * n) as u64));
-    g.bench_function("thin_forward", |b| b.iter(|| thin::forward(&x, m, &w, k, n, &bias, &mut y)));
-    g.bench_function("gemm_crate_forward", |b| {
-        b.iter(|| strided::matmul(m, n, k, strided::Mat::rows(&x, k), strided::Mat::rows(&w, n), &mut y, n, false, true))
-    });
-    g.throughput(Throughput::Elements((2 * m * k * n + 2 * m * (k / 2) * n) as u64));
-    g.bench_function("thin_backward_with_adam", |b| {
-        b.iter(|| thin::backward(&x, &dy, m, k, n, &mut w, [&mut wm, &mut wv], &mut dxt, k / 2, |w, g, [mm, vv]| adam_apply(w, g, mm, vv, consts)))
-    });
-    g.finish();
+    for (k, n, dx_rows) in [(8192, 1024, 4096), (1024, 1024, 1024), (512, 4096, 512)] {
+        let m = B;
+        let layout = thin::Tiled { k, n };
+        let x: Vec<f32> = (0..m * k).map(|i| ((i * 7919) % 1000) as f32 * 1e-3 - 0.5).collect();
+        let dy: Vec<f32> = (0..m * n).map(|i| ((i * 104_729) % 1000) as f32 * 1e-6 - 5e-4).collect();
+        let w: Vec<f32> = (0..k * n).map(|i| ((i * 15_485_863) % 1000) as f32 * 1e-5 - 5e-3).collect();
+        let mut wt = layout.tile(&w);
+        let (mut wm, mut wv) = (vec![0f32; layout.len()], vec![0f32; layout.len()]);
+        let bias = vec![0.1f32; n];
+        let mut y = vec![0f32; m * n];
+        let mut dx = vec![0f32; m * dx_rows];
+        let consts = lastmeter::train::adam::adam_consts(1e-4, 1);
+        let mut g = c.benchmark_group(format!("layer_{m}x{k}x{n}"));
+        g.sample_size(20);
+        g.throughput(Throughput::Elements((2 * m * k * n) as u64));
+        g.bench_function("thin_forward", |b| b.iter(|| thin::forward(&x, m, &wt, layout, &bias, &mut y)));
+        if k == 8192 {
+            g.bench_function("gemm_crate_forward", |b| {
+                b.iter(|| strided::matmul(m, n, k, strided::Mat::rows(&x, k), strided::Mat::rows(&w, n), &mut y, n, false, true))
+            });
+        }
+        g.throughput(Throughput::Elements((2 * m * k * n + 2 * m * dx_rows * n) as u64));
+        g.bench_function("thin_backward_with_adam", |b| {
+            b.iter(|| thin::backward(&x, &dy, m, &mut wt, layout, &mut dx, dx_rows, thin::Update::Adam { m: &mut wm, v: &mut wv, consts }))
+        });
+        g.finish();
+    }
 }
 
 criterion_group!(benches, bench, machine, layers);

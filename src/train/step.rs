@@ -1,29 +1,34 @@
 //! The training step on the flex device, on host f32 slices: the decoder's
-//! forward, the cross-entropy, a hand-written backward and Adam, with the
-//! `gemm` crate (the one under burn-flex's matmul; AVX2+FMA or AVX-512 picked
-//! at run time) for every product, its operands given by strides so that no
-//! transpose is ever copied.
+//! forward, the cross-entropy, a hand-written backward and Adam.
+//!
+//! Two ways to hold the parameters, one skeleton ([`run_step`]: forward, loss, backward last
+//! layer first):
+//! - [`HostStep`] (AVX2 + FMA): every weight and its two moments in the tiled layout of
+//!   [`thin`], kept across steps, so that the forward and the fused backward stream them
+//!   sequentially; the trainer holds one for a whole run and writes the parameters back
+//!   ([`HostStep::write_back`]) where it validates or saves;
+//! - row-major in the [`Params`] tensors with the `gemm` crate for every product (its
+//!   operands given by strides, so that no transpose is ever copied): the path of CPUs
+//!   without AVX2.
 //!
 //! burn's autodiff (the path every other device takes, [`super::trainer::train_step_burn`])
-//! is the reference this is tested against (`tests` below, odd sizes). What
-//! makes it faster than the autodiff graph:
-//! - no transposed copies: `dX = dY Wᵀ` and `dW = Xᵀ dY` read `W` and `X`
-//!   through swapped strides;
-//! - `dW = Xᵀ dY` is computed block of rows by block of rows, each block fed
-//!   straight to Adam while it is in cache: the gradient of a weight never
-//!   goes to memory, and Adam's moments and the parameter are read and written
-//!   once per step, in place (the parameter tensors are uniquely owned flex
-//!   tensors, mutated without a copy);
-//! - a layer's weight is updated as soon as its `dX` has been computed (it is
-//!   not needed afterwards), which is the same arithmetic as computing every
-//!   gradient first: no gradient depends on an updated weight;
-//! - only the box-feature half of `dH₀` is computed: the other half is the
-//!   gradient of the score matrix, which depends on no weight;
-//! - SiLU's derivative `σ(z) (1 + z (1 - σ(z)))` (ATen's `silu_backward`) from
-//!   the stored pre-activations, 16 lanes at a time.
+//! is the reference both are tested against (`tests` below, odd sizes). What makes them
+//! faster than the autodiff graph:
+//! - no transposed copies: `dX = dY Wᵀ` and `dW = Xᵀ dY` read `W` and `X` in place;
+//! - the gradient of a weight is handed to Adam while it is in cache (in registers, tiled):
+//!   it never goes to memory, and Adam's moments and the parameter are read and written once
+//!   per step, in place;
+//! - a layer's weight is updated as soon as its `dX` has been computed (it is not needed
+//!   afterwards), which is the same arithmetic as computing every gradient first: no
+//!   gradient depends on an updated weight;
+//! - only the box-feature half of `dH₀` is computed: the other half is the gradient of the
+//!   score matrix, which depends on no weight;
+//! - SiLU's derivative `σ(z) (1 + z (1 - σ(z)))` (ATen's `silu_backward`) from the stored
+//!   pre-activations, 16 lanes at a time.
 //!
-//! Adam's per-element arithmetic is [`crate::nn::cpu::adam::adam_apply`], shared with
-//! the burn path, so both compute the same update from the same gradient.
+//! Adam's per-element arithmetic is [`crate::nn::cpu::adam::adam_apply`]'s (the tiled kernels
+//! run its 8-lane form on the gradient in registers), shared with the burn path, so every path
+//! computes the same update from the same gradient.
 
 use burn::backend::Flex;
 use burn::backend::flex::FlexTensor;
@@ -32,231 +37,38 @@ use rayon::prelude::*;
 
 use super::adam::{Adam, adam_consts};
 use super::model::Params;
+use crate::checkpoint::{to_device, to_host};
+use crate::error::{Error, Result};
 use crate::nn::cpu::adam::adam_apply;
 use crate::nn::cpu::math::{silu_backward, silu_into as silu};
 use crate::nn::cpu::strided::{Mat, matmul};
-use crate::nn::cpu::thin;
-use crate::error::{Error, Result};
-
-/// `c[m, n] = a[m, k] · b[k, n] + bias`, all row-major.
-#[allow(clippy::too_many_arguments)]
-fn linear(a: &[f32], m: usize, b: &[f32], k: usize, n: usize, bias: &[f32], c: &mut [f32], use_thin: bool) {
-    if use_thin {
-        thin::forward(a, m, b, k, n, bias, c);
-        return;
-    }
-    for r in 0..m {
-        c[r * n..(r + 1) * n].copy_from_slice(&bias[..n]);
-    }
-    matmul(m, n, k, Mat::rows(a, k), Mat::rows(b, n), c, n, true, true);
-}
-
-/// What happens to a layer's gradient once it is computed.
-enum Sink<'a> {
-    /// Adam's update of the parameter in place (moments `m`, `v` of the same layout).
-    Adam { consts: [f32; 6] },
-    /// Collected (tests): one vector per parameter tensor.
-    Collect(&'a mut Vec<Vec<f32>>),
-}
-
-/// Rows of `dW` computed (and updated) per task: about 64 K floats (256 KiB:
-/// the block is still in L2 when Adam reads it).
-fn block_rows(d_out: usize) -> usize {
-    (BLOCK / d_out.max(1)).max(1)
-}
-
-/// Target floats of a `dW` block.
-const BLOCK: usize = 1 << 16;
-
-thread_local! {
-    static SCRATCH: std::cell::Cell<Vec<f32>> = const { std::cell::Cell::new(Vec::new()) };
-}
-
-/// One layer's Adam moments: the weight's first and second, then the bias's.
-type AdamMoments<'a> = (&'a mut [f32], &'a mut [f32], &'a mut [f32], &'a mut [f32]);
-
-/// The bias gradient `Σ_b dY` of `dy` `[b, d_out]`.
-fn column_sums(dy: &[f32], b: usize, d_out: usize) -> Vec<f32> {
-    let mut db = vec![0.0f32; d_out];
-    for r in 0..b {
-        for (acc, v) in db.iter_mut().zip(&dy[r * d_out..(r + 1) * d_out]) {
-            *acc += v;
-        }
-    }
-    db
-}
-
-/// One linear layer's backward: its input `x` `[b, d_in]` and upstream gradient `dy`
-/// `[b, d_out]`; `dX` is wanted for the first `dx_rows` inputs.
-struct LayerGrad<'a> {
-    x: &'a [f32],
-    dy: &'a [f32],
-    b: usize,
-    d_in: usize,
-    d_out: usize,
-    dx_rows: usize,
-}
-
-impl LayerGrad<'_> {
-    /// `dX` (`[b, dx_rows]`, before SiLU's derivative, from the weight before its update) and
-    /// the weight and bias gradients to `sink`: in one pass over the weight with
-    /// [`thin::backward`] when `use_thin`, else with the `gemm` crate.
-    fn backward(&self, w: &mut [f32], bias: &mut [f32], state: Option<AdamMoments>, sink: &mut Sink, use_thin: bool) -> Vec<f32> {
-        let &LayerGrad { x, dy, b, d_in, d_out, dx_rows } = self;
-        let mut dx = vec![0.0f32; b * dx_rows];
-        if !use_thin {
-            // dX = dY Wᵀ: the first dx_rows rows of W, read through swapped strides.
-            matmul(b, dx_rows, d_out, Mat::rows(dy, d_out), Mat::t(&w[..dx_rows * d_out], d_out), &mut dx, dx_rows, false, true);
-            weight_grad(x, dy, b, d_in, d_out, w, bias, state, sink);
-            return dx;
-        }
-        let db = column_sums(dy, b, d_out);
-        let mut dxt = vec![0.0f32; dx_rows * b];
-        match sink {
-            Sink::Adam { consts } => {
-                let (wm, wv, bm, bv) = state.expect("Adam moments");
-                let consts = *consts;
-                thin::backward(x, dy, b, d_in, d_out, w, [wm, wv], &mut dxt, dx_rows, |w, g, [m, v]| adam_apply(w, g, m, v, consts));
-                adam_apply(bias, &db, bm, bv, consts);
-            }
-            Sink::Collect(out) => {
-                let mut gw = vec![0.0f32; d_in * d_out];
-                thin::backward(x, dy, b, d_in, d_out, w, [&mut gw[..]], &mut dxt, dx_rows, |_, g, [o]| o.copy_from_slice(g));
-                out.push(gw);
-                out.push(db);
-            }
-        }
-        for (i, col) in dxt.chunks_exact(b.max(1)).enumerate() {
-            for (r, v) in col.iter().enumerate() {
-                dx[r * dx_rows + i] = *v;
-            }
-        }
-        dx
-    }
-}
-
-/// The gradient of one linear layer's weight `dW = Xᵀ dY` (`X` `[b, d_in]`,
-/// `dY` `[b, d_out]`) and bias `Σ_b dY`, handed to `sink` block of rows by block.
-#[allow(clippy::too_many_arguments)]
-fn weight_grad(
-    x: &[f32],
-    dy: &[f32],
-    b: usize,
-    d_in: usize,
-    d_out: usize,
-    w: &mut [f32],
-    bias: &mut [f32],
-    state: Option<AdamMoments>,
-    sink: &mut Sink,
-) {
-    let db = column_sums(dy, b, d_out);
-    // Rows r0.. of Xᵀ: element (i, r) = x[r * d_in + r0 + i].
-    let xt = |r0: usize| Mat { data: &x[r0..], rs: 1, cs: d_in };
-    let dy = Mat::rows(dy, d_out);
-    match sink {
-        Sink::Adam { consts } => {
-            let (wm, wv, bm, bv) = state.expect("Adam moments");
-            let consts = *consts;
-            let rows = block_rows(d_out);
-            let blk = rows * d_out;
-            w.par_chunks_mut(blk).zip(wm.par_chunks_mut(blk)).zip(wv.par_chunks_mut(blk)).enumerate().for_each(|(i, ((w, m), v))| {
-                let n = w.len() / d_out;
-                // Taken out of the thread-local (not borrowed), so a nested use cannot conflict.
-                let mut g = SCRATCH.take();
-                g.resize(w.len(), 0.0);
-                matmul(n, d_out, b, xt(i * rows), dy, &mut g, d_out, false, false);
-                adam_apply(w, &g, m, v, consts);
-                SCRATCH.set(g);
-            });
-            adam_apply(bias, &db, bm, bv, consts);
-        }
-        Sink::Collect(out) => {
-            let mut g = vec![0.0f32; d_in * d_out];
-            matmul(d_in, d_out, b, xt(0), dy, &mut g, d_out, false, true);
-            out.push(g);
-            out.push(db);
-        }
-    }
-}
-
-/// The parameters as mutable f32 slices: the flex tensors taken out of `params`
-/// (uniquely owned ones are mutated in place, shared ones copied first), put
-/// back by [`put_back`].
-fn take_params(params: &mut Params) -> Result<Vec<FlexTensor>> {
-    let tensors = std::mem::take(&mut params.tensors);
-    let mut out = Vec::with_capacity(tensors.len());
-    for t in tensors {
-        let t = match t.try_into_primitive::<Flex>() {
-            Ok(t) => t,
-            Err(_) => return Err(Error::Backend("cpu training step: a parameter is not on the flex device".into())),
-        };
-        let t = if t.dtype() != DType::F32 {
-            Tensor::<2>::from_primitive::<Flex>(t).cast(DType::F32).try_into_primitive::<Flex>().map_err(|_| Error::Backend("flex".into()))?
-        } else {
-            t
-        };
-        let t = match t.layout().contiguous_offsets() {
-            Some((0, _)) => t,
-            _ => t.to_contiguous(),
-        };
-        out.push(t);
-    }
-    Ok(out)
-}
-
-fn put_back(params: &mut Params, tensors: Vec<FlexTensor>) {
-    params.tensors = tensors.into_iter().map(Tensor::<2>::from_primitive::<Flex>).collect();
-}
-
-fn slice_mut(t: &mut FlexTensor) -> &mut [f32] {
-    let n = t.layout().num_elements();
-    &mut t.storage_mut::<f32>()[..n]
-}
-
-/// Checks the inputs of a step against the architecture.
-fn check(params: &Params, boxes: &[f32], scores: &[f32], labels: &[[u8; 3]]) -> Result<usize> {
-    let b = labels.len();
-    let t2 = params.config.box_features();
-    if b == 0 {
-        return Err(Error::Input("training step: empty batch".into()));
-    }
-    if boxes.len() != b * 8 || scores.len() != b * t2 {
-        return Err(Error::Input(format!(
-            "training step: {b} labels, {} box values (expected {}), {} score values (expected {})",
-            boxes.len(),
-            b * 8,
-            scores.len(),
-            b * t2
-        )));
-    }
-    if let Some(l) = labels.iter().find(|l| l.iter().any(|&c| c > 2)) {
-        return Err(Error::Input(format!("training step: label {l:?} outside {{0, 1, 2}}")));
-    }
-    Ok(b)
-}
+use crate::nn::cpu::thin::{self, Tiled, Update};
 
 /// The layer shapes `(d_in, d_out)`: box MLP, trunk, fused heads.
-fn dims(params: &Params) -> [(usize, usize); 7] {
-    let c = &params.config;
-    let (t2, h, bh) = (c.box_features(), c.hidden, c.box_hidden);
-    [(8, bh), (bh, t2), (2 * t2, h), (h, h), (h, h), (h, h), (h, 9)]
+type Dims = [(usize, usize); 7];
+
+/// One way of holding the seven layers: their forward and their backward (which also
+/// updates, or collects, the layer's gradients).
+trait Layers {
+    /// `out[b, d_out] = x[b, d_in] W_k + b_k`.
+    fn forward(&self, k: usize, x: &[f32], b: usize, out: &mut [f32]);
+    /// The input gradient `[b, dx_rows]` of layer `k` (from its weight before any update), its
+    /// weight and bias gradients handed on.
+    fn backward(&mut self, k: usize, x: &[f32], dy: &[f32], b: usize, dx_rows: usize) -> Vec<f32>;
 }
 
-/// The forward, the loss and the backward of one batch; the gradients go to `sink`. Every
-/// product runs through [`thin`] when `use_thin` (where the CPU has it), else through the
-/// `gemm` crate. Returns the loss and the `[b, 9]` logits.
-#[allow(clippy::too_many_arguments)]
-fn step_inner(w: &mut [&mut [f32]], boxes: &[f32], scores: &[f32], labels: &[[u8; 3]], d: [(usize, usize); 7], mut adam: Option<&mut Adam>, sink: &mut Sink, use_thin: bool) -> (f32, Vec<f32>) {
+/// The forward, the loss and the backward of one batch through `layers`. Returns the loss and
+/// the `[b, 9]` logits.
+fn run_step(layers: &mut impl Layers, boxes: &[f32], scores: &[f32], labels: &[[u8; 3]], d: Dims) -> (f32, Vec<f32>) {
     let b = labels.len();
     let t2 = d[1].1;
     // Forward. xs[k] is the input of layer k, zs[k] its pre-activation output (k < 6).
     let mut xs: Vec<Vec<f32>> = Vec::with_capacity(7);
     let mut zs: Vec<Vec<f32>> = Vec::with_capacity(6);
     xs.push(boxes.to_vec());
-    for k in 0..7 {
-        let (din, dout) = d[k];
+    for (k, &(_, dout)) in d.iter().enumerate() {
         let mut z = vec![0.0f32; b * dout];
-        linear(&xs[k], b, &w[2 * k][..], din, dout, &w[2 * k + 1][..], &mut z, use_thin);
+        layers.forward(k, &xs[k], b, &mut z);
         if k == 6 {
             zs.push(z);
             break;
@@ -298,49 +110,318 @@ fn step_inner(w: &mut [&mut [f32]], boxes: &[f32], scores: &[f32], labels: &[[u8
     }
     let loss = -loss / n;
     // Backward, last layer first; a layer's weight is updated once its dX is computed.
-    let mut collected = Vec::new();
     for k in (0..7).rev() {
-        let (din, dout) = d[k];
         // dX only for the box-feature columns of h₀ (layer 2) and none for the boxes (layer 0).
         let dx_rows = match k {
             0 => 0,
             2 => t2,
-            _ => din,
+            _ => d[k].0,
         };
-        let (wk, rest) = w.split_at_mut(2 * k + 1);
-        let (wk, bk) = (&mut wk[2 * k], &mut rest[0]);
-        let state = adam.as_deref_mut().map(|a| {
-            let (m0, m1) = a.m.split_at_mut(2 * k + 1);
-            let (v0, v1) = a.v.split_at_mut(2 * k + 1);
-            (&mut m0[2 * k][..], &mut v0[2 * k][..], &mut m1[0][..], &mut v1[0][..])
-        });
-        let layer = LayerGrad { x: &xs[k], dy: &g, b, d_in: din, d_out: dout, dx_rows };
-        let mut dx = if matches!(sink, Sink::Adam { .. }) {
-            layer.backward(wk, bk, state, sink, use_thin)
-        } else {
-            layer.backward(wk, bk, None, &mut Sink::Collect(&mut collected), use_thin)
-        };
+        let mut dx = layers.backward(k, &xs[k], &g, b, dx_rows);
         if k > 0 {
             silu_backward(&zs[k - 1], &mut dx);
             g = dx;
         }
     }
-    if let Sink::Collect(out) = sink {
-        // Collected last layer first, two at a time: back to parameter order.
-        let pairs: Vec<_> = collected.chunks_exact(2).map(|c| c.to_vec()).collect();
-        for p in pairs.into_iter().rev() {
-            out.extend(p);
-        }
-    }
     (loss, logits)
 }
 
-/// One training step (forward, cross-entropy, backward, Adam) on host inputs:
-/// boxes `[b, 8]`, flattened score matrices `[b, T²]`, labels. Returns the loss
-/// and the predictions of the forward (before the update).
-pub fn train_step(params: &mut Params, adam: &mut Adam, boxes: &[f32], scores: &[f32], labels: &[[u8; 3]]) -> Result<(f32, Vec<[u8; 3]>)> {
-    check(params, boxes, scores, labels)?;
-    let d = dims(params);
+/// The bias gradient `Σ_b dY` of `dy` `[b, d_out]`.
+fn column_sums(dy: &[f32], b: usize, d_out: usize) -> Vec<f32> {
+    let mut db = vec![0.0f32; d_out];
+    for r in 0..b {
+        for (acc, v) in db.iter_mut().zip(&dy[r * d_out..(r + 1) * d_out]) {
+            *acc += v;
+        }
+    }
+    db
+}
+
+/// One layer held by [`HostStep`]: the weight and its moments tiled, the bias and its moments.
+#[derive(Debug, Clone)]
+struct TiledLayer {
+    layout: Tiled,
+    w: Vec<f32>,
+    wm: Vec<f32>,
+    wv: Vec<f32>,
+    b: Vec<f32>,
+    bm: Vec<f32>,
+    bv: Vec<f32>,
+}
+
+/// The decoder's parameters and Adam's moments in the tiled layout of [`thin`] (AVX2 + FMA),
+/// for many steps in a row: the weights are tiled once, not on every step.
+///
+/// Between [`HostStep::new`] and [`HostStep::write_back`] it holds the training state: the
+/// [`Params`] tensors and the [`Adam`] moments it was made from are not updated by
+/// [`HostStep::step`] (Adam's step count and learning rate are: they are read and counted
+/// there).
+#[derive(Debug, Clone)]
+pub struct HostStep {
+    dims: Dims,
+    layers: Vec<TiledLayer>,
+}
+
+/// What the tiled backward does with a layer's gradients.
+enum TiledSink<'a> {
+    /// Adam's update with these constants.
+    Adam([f32; 6]),
+    /// Collected (tests), row-major, one vector per parameter tensor, last layer first.
+    Collect(&'a mut Vec<Vec<f32>>),
+}
+
+/// [`HostStep`]'s layers with what their gradients are for.
+struct TiledLayers<'a> {
+    layers: &'a mut [TiledLayer],
+    sink: TiledSink<'a>,
+}
+
+impl Layers for TiledLayers<'_> {
+    fn forward(&self, k: usize, x: &[f32], b: usize, out: &mut [f32]) {
+        let l = &self.layers[k];
+        thin::forward(x, b, &l.w, l.layout, &l.b, out);
+    }
+
+    fn backward(&mut self, k: usize, x: &[f32], dy: &[f32], b: usize, dx_rows: usize) -> Vec<f32> {
+        let l = &mut self.layers[k];
+        let mut dx = vec![0.0f32; b * dx_rows];
+        let db = column_sums(dy, b, l.layout.n);
+        match &mut self.sink {
+            TiledSink::Adam(consts) => {
+                thin::backward(x, dy, b, &mut l.w, l.layout, &mut dx, dx_rows, Update::Adam { m: &mut l.wm, v: &mut l.wv, consts: *consts });
+                adam_apply(&mut l.b, &db, &mut l.bm, &mut l.bv, *consts);
+            }
+            TiledSink::Collect(out) => {
+                let mut g = vec![0.0f32; l.layout.len()];
+                thin::backward(x, dy, b, &mut l.w, l.layout, &mut dx, dx_rows, Update::Store(&mut g));
+                out.push(db);
+                out.push(l.layout.untile(&g));
+            }
+        }
+        dx
+    }
+}
+
+/// A parameter tensor's values on the host, f32.
+fn host_f32(t: &Tensor<2>) -> Result<Vec<f32>> {
+    to_host(t.clone())?.to_f32().ok_or_else(|| Error::Backend("cpu training step: a parameter is not f32".into()))
+}
+
+impl HostStep {
+    /// The state of `params` and `adam`'s moments, tiled.
+    ///
+    /// # Errors
+    /// When the CPU lacks AVX2 + FMA ([`thin::available`]), the moments do not match the
+    /// parameters, or a tensor cannot be read.
+    pub fn new(params: &Params, adam: &Adam) -> Result<Self> {
+        if !thin::available() {
+            return Err(Error::Backend("cpu training step: the tiled kernels need AVX2 + FMA".into()));
+        }
+        check_moments(params, adam)?;
+        let dims = dims(params);
+        let mut layers = Vec::with_capacity(7);
+        for (k, &(d_in, d_out)) in dims.iter().enumerate() {
+            let layout = Tiled { k: d_in, n: d_out };
+            let w = host_f32(&params.tensors[2 * k])?;
+            layers.push(TiledLayer {
+                layout,
+                w: layout.tile(&w),
+                wm: layout.tile(&adam.m[2 * k]),
+                wv: layout.tile(&adam.v[2 * k]),
+                b: host_f32(&params.tensors[2 * k + 1])?,
+                bm: adam.m[2 * k + 1].clone(),
+                bv: adam.v[2 * k + 1].clone(),
+            });
+        }
+        Ok(HostStep { dims, layers })
+    }
+
+    /// One training step (forward, cross-entropy, backward, Adam at `adam.lr`, counted in
+    /// `adam.step`) on boxes `[b, 8]`, flattened score matrices `[b, T²]` and labels. Returns
+    /// the loss and the predictions of the forward (before the update).
+    pub fn step(&mut self, adam: &mut Adam, boxes: &[f32], scores: &[f32], labels: &[[u8; 3]]) -> Result<(f32, Vec<[u8; 3]>)> {
+        check_batch(self.dims, boxes, scores, labels)?;
+        adam.step += 1;
+        let sink = TiledSink::Adam(adam_consts(adam.lr, adam.step));
+        let (loss, logits) = run_step(&mut TiledLayers { layers: &mut self.layers, sink }, boxes, scores, labels, self.dims);
+        Ok((loss, super::model::predictions(&logits)))
+    }
+
+    /// The loss, `[b, 9]` logits and the gradients (one per parameter tensor, in
+    /// [`Params::tensors`] order, row-major) of one batch, without an update (tests).
+    fn gradients(&mut self, boxes: &[f32], scores: &[f32], labels: &[[u8; 3]]) -> Result<(f32, Vec<f32>, Vec<Vec<f32>>)> {
+        check_batch(self.dims, boxes, scores, labels)?;
+        let mut grads = Vec::new();
+        let (loss, logits) = run_step(&mut TiledLayers { layers: &mut self.layers, sink: TiledSink::Collect(&mut grads) }, boxes, scores, labels, self.dims);
+        // Collected last layer first, bias before weight: reversed, parameter order.
+        grads.reverse();
+        Ok((loss, logits, grads))
+    }
+
+    /// Writes the current parameters into `params` (new tensors on their device) and the
+    /// moments into `adam`.
+    ///
+    /// # Errors
+    /// When `params` or `adam` are not of this state's architecture.
+    pub fn write_back(&self, params: &mut Params, adam: &mut Adam) -> Result<()> {
+        if dims(params) != self.dims {
+            return Err(Error::Backend(format!("cpu training step: parameters of layers {:?} written back into {:?}", self.dims, dims(params))));
+        }
+        check_moments(params, adam)?;
+        for (k, l) in self.layers.iter().enumerate() {
+            let device = params.tensors[2 * k].device();
+            let (d_in, d_out) = (l.layout.k, l.layout.n);
+            params.tensors[2 * k] = to_device(l.layout.untile(&l.w), [d_in, d_out], &device);
+            params.tensors[2 * k + 1] = to_device(l.b.clone(), [1, d_out], &device);
+            adam.m[2 * k] = l.layout.untile(&l.wm);
+            adam.v[2 * k] = l.layout.untile(&l.wv);
+            adam.m[2 * k + 1].clone_from(&l.bm);
+            adam.v[2 * k + 1].clone_from(&l.bv);
+        }
+        Ok(())
+    }
+}
+
+/// What happens to a layer's gradient once it is computed (the row-major path).
+enum Sink<'a> {
+    /// Adam's update of the parameter in place (moments `m`, `v` of the same layout).
+    Adam { consts: [f32; 6] },
+    /// Collected (tests): one vector per parameter tensor, last layer first, bias before weight.
+    Collect(&'a mut Vec<Vec<f32>>),
+}
+
+/// Rows of `dW` computed (and updated) per task: about 64 K floats (256 KiB:
+/// the block is still in L2 when Adam reads it).
+fn block_rows(d_out: usize) -> usize {
+    (BLOCK / d_out.max(1)).max(1)
+}
+
+/// Target floats of a `dW` block.
+const BLOCK: usize = 1 << 16;
+
+thread_local! {
+    static SCRATCH: std::cell::Cell<Vec<f32>> = const { std::cell::Cell::new(Vec::new()) };
+}
+
+/// The row-major parameters (the [`Params`] tensors as mutable slices) with Adam's moments
+/// and what their gradients are for: the `gemm` crate for every product.
+struct RowMajor<'a, 'b> {
+    w: &'a mut [&'b mut [f32]],
+    dims: Dims,
+    adam: Option<&'a mut Adam>,
+    sink: Sink<'a>,
+}
+
+impl Layers for RowMajor<'_, '_> {
+    fn forward(&self, k: usize, x: &[f32], b: usize, out: &mut [f32]) {
+        let (d_in, d_out) = self.dims[k];
+        let bias = &self.w[2 * k + 1][..d_out];
+        for r in 0..b {
+            out[r * d_out..(r + 1) * d_out].copy_from_slice(bias);
+        }
+        matmul(b, d_out, d_in, Mat::rows(x, d_in), Mat::rows(&self.w[2 * k][..], d_out), out, d_out, true, true);
+    }
+
+    fn backward(&mut self, k: usize, x: &[f32], dy: &[f32], b: usize, dx_rows: usize) -> Vec<f32> {
+        let (d_in, d_out) = self.dims[k];
+        let (wk, rest) = self.w.split_at_mut(2 * k + 1);
+        let (w, bias) = (&mut wk[2 * k], &mut rest[0]);
+        let mut dx = vec![0.0f32; b * dx_rows];
+        // dX = dY Wᵀ: the first dx_rows rows of W, read through swapped strides.
+        matmul(b, dx_rows, d_out, Mat::rows(dy, d_out), Mat::t(&w[..dx_rows * d_out], d_out), &mut dx, dx_rows, false, true);
+        let db = column_sums(dy, b, d_out);
+        // Rows r0.. of Xᵀ: element (i, r) = x[r * d_in + r0 + i].
+        let xt = |r0: usize| Mat { data: &x[r0..], rs: 1, cs: d_in };
+        let dy = Mat::rows(dy, d_out);
+        match (&mut self.sink, self.adam.as_deref_mut()) {
+            (Sink::Adam { consts }, Some(adam)) => {
+                let consts = *consts;
+                let (m0, m1) = adam.m.split_at_mut(2 * k + 1);
+                let (v0, v1) = adam.v.split_at_mut(2 * k + 1);
+                let (wm, wv, bm, bv) = (&mut m0[2 * k][..], &mut v0[2 * k][..], &mut m1[0][..], &mut v1[0][..]);
+                let rows = block_rows(d_out);
+                let blk = rows * d_out;
+                w.par_chunks_mut(blk).zip(wm.par_chunks_mut(blk)).zip(wv.par_chunks_mut(blk)).enumerate().for_each(|(i, ((w, m), v))| {
+                    let n = w.len() / d_out;
+                    // Taken out of the thread-local (not borrowed), so a nested use cannot conflict.
+                    let mut g = SCRATCH.take();
+                    g.resize(w.len(), 0.0);
+                    matmul(n, d_out, b, xt(i * rows), dy, &mut g, d_out, false, false);
+                    adam_apply(w, &g, m, v, consts);
+                    SCRATCH.set(g);
+                });
+                adam_apply(bias, &db, bm, bv, consts);
+            }
+            (Sink::Collect(out), _) => {
+                let mut g = vec![0.0f32; d_in * d_out];
+                matmul(d_in, d_out, b, xt(0), dy, &mut g, d_out, false, true);
+                out.push(db);
+                out.push(g);
+            }
+            (Sink::Adam { .. }, None) => unreachable!("an Adam sink comes with Adam's moments"),
+        }
+        dx
+    }
+}
+
+/// The parameters as mutable f32 slices: the flex tensors taken out of `params`
+/// (uniquely owned ones are mutated in place, shared ones copied first), put
+/// back by [`put_back`].
+fn take_params(params: &mut Params) -> Result<Vec<FlexTensor>> {
+    let tensors = std::mem::take(&mut params.tensors);
+    let mut out = Vec::with_capacity(tensors.len());
+    for t in tensors {
+        let t = match t.try_into_primitive::<Flex>() {
+            Ok(t) => t,
+            Err(_) => return Err(Error::Backend("cpu training step: a parameter is not on the flex device".into())),
+        };
+        let t = if t.dtype() != DType::F32 {
+            Tensor::<2>::from_primitive::<Flex>(t).cast(DType::F32).try_into_primitive::<Flex>().map_err(|_| Error::Backend("flex".into()))?
+        } else {
+            t
+        };
+        let t = match t.layout().contiguous_offsets() {
+            Some((0, _)) => t,
+            _ => t.to_contiguous(),
+        };
+        out.push(t);
+    }
+    Ok(out)
+}
+
+fn put_back(params: &mut Params, tensors: Vec<FlexTensor>) {
+    params.tensors = tensors.into_iter().map(Tensor::<2>::from_primitive::<Flex>).collect();
+}
+
+fn slice_mut(t: &mut FlexTensor) -> &mut [f32] {
+    let n = t.layout().num_elements();
+    &mut t.storage_mut::<f32>()[..n]
+}
+
+/// Checks the inputs of a step against the architecture.
+fn check_batch(d: Dims, boxes: &[f32], scores: &[f32], labels: &[[u8; 3]]) -> Result<usize> {
+    let b = labels.len();
+    let t2 = d[1].1;
+    if b == 0 {
+        return Err(Error::Input("training step: empty batch".into()));
+    }
+    if boxes.len() != b * 8 || scores.len() != b * t2 {
+        return Err(Error::Input(format!(
+            "training step: {b} labels, {} box values (expected {}), {} score values (expected {})",
+            boxes.len(),
+            b * 8,
+            scores.len(),
+            b * t2
+        )));
+    }
+    if let Some(l) = labels.iter().find(|l| l.iter().any(|&c| c > 2)) {
+        return Err(Error::Input(format!("training step: label {l:?} outside {{0, 1, 2}}")));
+    }
+    Ok(b)
+}
+
+/// Checks Adam's moments against the parameters.
+fn check_moments(params: &Params, adam: &Adam) -> Result<()> {
     if adam.m.len() != params.tensors.len() || adam.v.len() != params.tensors.len() {
         return Err(Error::Backend(format!("Adam: {} moment tensors for {} parameters", adam.m.len(), params.tensors.len())));
     }
@@ -350,12 +431,38 @@ pub fn train_step(params: &mut Params, adam: &mut Adam, boxes: &[f32], scores: &
             return Err(Error::Backend(format!("Adam: parameter {k} has {n} elements, its moments {} and {}", adam.m[k].len(), adam.v[k].len())));
         }
     }
+    Ok(())
+}
+
+/// The layer shapes `(d_in, d_out)`: box MLP, trunk, fused heads.
+fn dims(params: &Params) -> Dims {
+    let c = &params.config;
+    let (t2, h, bh) = (c.box_features(), c.hidden, c.box_hidden);
+    [(8, bh), (bh, t2), (2 * t2, h), (h, h), (h, h), (h, h), (h, 9)]
+}
+
+/// One training step (forward, cross-entropy, backward, Adam) on host inputs:
+/// boxes `[b, 8]`, flattened score matrices `[b, T²]`, labels. Returns the loss
+/// and the predictions of the forward (before the update).
+///
+/// With AVX2 + FMA this tiles the parameters, steps and writes them back: for many steps in a
+/// row, keep a [`HostStep`] instead (the trainer does).
+pub fn train_step(params: &mut Params, adam: &mut Adam, boxes: &[f32], scores: &[f32], labels: &[[u8; 3]]) -> Result<(f32, Vec<[u8; 3]>)> {
+    check_batch(dims(params), boxes, scores, labels)?;
+    check_moments(params, adam)?;
+    if thin::available() {
+        let mut host = HostStep::new(params, adam)?;
+        let out = host.step(adam, boxes, scores, labels)?;
+        host.write_back(params, adam)?;
+        return Ok(out);
+    }
+    let d = dims(params);
     let mut tensors = take_params(params)?;
     adam.step += 1;
-    let mut sink = Sink::Adam { consts: adam_consts(adam.lr, adam.step) };
+    let sink = Sink::Adam { consts: adam_consts(adam.lr, adam.step) };
     let (loss, logits) = {
         let mut w: Vec<&mut [f32]> = tensors.iter_mut().map(slice_mut).collect();
-        step_inner(&mut w, boxes, scores, labels, d, Some(adam), &mut sink, thin::available())
+        run_step(&mut RowMajor { w: &mut w, dims: d, adam: Some(adam), sink }, boxes, scores, labels, d)
     };
     put_back(params, tensors);
     Ok((loss, super::model::predictions(&logits)))
@@ -367,17 +474,25 @@ pub fn gradients(params: &mut Params, boxes: &[f32], scores: &[f32], labels: &[[
     gradients_on(params, boxes, scores, labels, thin::available())
 }
 
-/// [`gradients`] with the products of [`thin`] or (`use_thin` false) of the `gemm` crate.
-fn gradients_on(params: &mut Params, boxes: &[f32], scores: &[f32], labels: &[[u8; 3]], use_thin: bool) -> Result<(f32, Vec<f32>, Vec<Vec<f32>>)> {
-    check(params, boxes, scores, labels)?;
+/// [`gradients`] through the tiled kernels of [`thin`] or (`tiled` false) row-major with the
+/// `gemm` crate.
+fn gradients_on(params: &mut Params, boxes: &[f32], scores: &[f32], labels: &[[u8; 3]], tiled: bool) -> Result<(f32, Vec<f32>, Vec<Vec<f32>>)> {
     let d = dims(params);
+    check_batch(d, boxes, scores, labels)?;
+    if tiled {
+        let zeros = |t: &Tensor<2>| vec![0.0f32; t.dims().iter().product()];
+        let adam = Adam { lr: 0.0, step: 0, m: params.tensors.iter().map(zeros).collect(), v: params.tensors.iter().map(zeros).collect() };
+        return HostStep::new(params, &adam)?.gradients(boxes, scores, labels);
+    }
     let mut tensors = take_params(params)?;
     let mut grads = Vec::new();
     let (loss, logits) = {
         let mut w: Vec<&mut [f32]> = tensors.iter_mut().map(slice_mut).collect();
-        step_inner(&mut w, boxes, scores, labels, d, None, &mut Sink::Collect(&mut grads), use_thin)
+        run_step(&mut RowMajor { w: &mut w, dims: d, adam: None, sink: Sink::Collect(&mut grads) }, boxes, scores, labels, d)
     };
     put_back(params, tensors);
+    // Collected last layer first, bias before weight: reversed, parameter order.
+    grads.reverse();
     Ok((loss, logits, grads))
 }
 
@@ -471,17 +586,17 @@ mod tests {
             let grads = loss.backward();
             let want: Vec<Vec<f32>> = leaves.iter().map(|l| host(l.grad(&grads).unwrap())).collect();
 
-            // Both product paths: the thin kernels where the CPU has them, and the gemm crate.
-            for use_thin in [thin::available(), false] {
-                let (got_loss, got_logits, got) = gradients_on(&mut params, &boxes, &s, &c.labels, use_thin).unwrap();
+            // Both paths: tiled with the thin kernels where the CPU has them, and row-major with the gemm crate.
+            for tiled in [thin::available(), false] {
+                let (got_loss, got_logits, got) = gradients_on(&mut params, &boxes, &s, &c.labels, tiled).unwrap();
                 assert!(((got_loss - want_loss) / want_loss).abs() <= 1e-6, "config {k}: loss {got_loss} vs {want_loss}");
                 assert!(rel(&got_logits, &want_logits) <= 1e-5, "config {k}: logits {:e}", rel(&got_logits, &want_logits));
                 assert_eq!(got.len(), want.len());
                 for (i, (g, w)) in got.iter().zip(&want).enumerate() {
                     let e = rel(g, w);
-                    eprintln!("config {k} (thin: {use_thin}): gradient {i} ({} values): {e:.2e}", w.len());
+                    eprintln!("config {k} (tiled: {tiled}): gradient {i} ({} values): {e:.2e}", w.len());
                     assert!(w.iter().any(|x| *x != 0.0), "config {k}: gradient {i} is zero: the case tests nothing");
-                    assert!(e <= 1e-4, "config {k} (thin: {use_thin}): gradient of parameter {i}: worst difference {e:e} of its largest value");
+                    assert!(e <= 1e-4, "config {k} (tiled: {tiled}): gradient of parameter {i}: worst difference {e:e} of its largest value");
                 }
             }
         }

@@ -31,9 +31,11 @@ use super::model::{self, Params};
 use super::plot;
 use super::scheduler::ReduceLrOnPlateau;
 use super::state::{STATE_FILE, StateMeta, load_state, same_path, save_state};
+use super::step::HostStep;
 use crate::checkpoint::to_host;
 use crate::error::{Error, Result};
 use crate::models::decoder::DecoderConfig;
+use crate::nn::cpu::thin;
 use crate::output::write_atomic;
 use crate::progress::{bar, say};
 
@@ -414,6 +416,13 @@ pub fn train(opts: &TrainOptions, device: &Device) -> Result<TrainOutcome> {
     let mut batches_run = 0u64;
     let started = Instant::now();
     let mut last_msg = String::new();
+    // On AVX2 + FMA the step keeps the parameters and moments tiled for the whole run; they are
+    // written back into `params` and `adam` before anything reads them (validation, saving).
+    let mut host = match &train_scores {
+        Some(_) if thin::available() => Some(HostStep::new(&params, &adam)?),
+        _ => None,
+    };
+    let sync = |host: &Option<HostStep>, params: &mut Params, adam: &mut Adam| host.as_ref().map_or(Ok(()), |h| h.write_back(params, adam));
     while meta.epoch < opts.epochs {
         let epoch = meta.epoch;
         pb.set_prefix(format!("epoch {}/{}", epoch + 1, opts.epochs));
@@ -426,7 +435,10 @@ pub fn train(opts: &TrainOptions, device: &Device) -> Result<TrainOutcome> {
             let (loss, pred, labels) = match &train_scores {
                 Some(scores) => {
                     let (boxes, s, labels) = prep.scored_batch(&train_samples, scores, idx);
-                    let (loss, pred) = super::step::train_step(&mut params, &mut adam, &boxes, &s, &labels)?;
+                    let (loss, pred) = match &mut host {
+                        Some(h) => h.step(&mut adam, &boxes, &s, &labels)?,
+                        None => super::step::train_step(&mut params, &mut adam, &boxes, &s, &labels)?,
+                    };
                     (loss, pred, labels)
                 }
                 None => {
@@ -453,6 +465,7 @@ pub fn train(opts: &TrainOptions, device: &Device) -> Result<TrainOutcome> {
                 meta.total = counts.total;
                 meta.adam_step = adam.step;
                 meta.lr = adam.lr;
+                sync(&host, &mut params, &mut adam)?;
                 save_state(&state_path, &meta, &params, &adam)?;
                 plot::write_png(&opts.out.join("curves.png"), &meta.metrics)?;
                 pb.abandon();
@@ -477,6 +490,10 @@ pub fn train(opts: &TrainOptions, device: &Device) -> Result<TrainOutcome> {
         meta.total = 0;
         meta.adam_step = adam.step;
         meta.lr = adam.lr;
+        let stop = INTERRUPTED.load(Ordering::SeqCst) || opts.interrupt_after.is_some_and(|k| batches_run >= k);
+        if validate || stop {
+            sync(&host, &mut params, &mut adam)?;
+        }
         if validate {
             let v = evaluate(&params, &val_prep, &val_samples, opts.val_batch_size, device)?;
             row.val_accuracy = Some(v.accuracy());
@@ -496,7 +513,6 @@ pub fn train(opts: &TrainOptions, device: &Device) -> Result<TrainOutcome> {
         }
         meta.metrics.push(row);
         write_atomic(&opts.out.join("metrics.csv"), metrics_csv(&meta.metrics).as_bytes())?;
-        let stop = INTERRUPTED.load(Ordering::SeqCst) || opts.interrupt_after.is_some_and(|k| batches_run >= k);
         if validate || (stop && meta.epoch < opts.epochs) {
             save_state(&state_path, &meta, &params, &adam)?;
             plot::write_png(&opts.out.join("curves.png"), &meta.metrics)?;

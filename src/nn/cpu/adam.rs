@@ -34,6 +34,48 @@ fn adam_scalar(p: &mut [f32], g: &[f32], m: &mut [f32], v: &mut [f32], [w1, b2, 
     }
 }
 
+/// Adam's constants ([`adam_apply`]'s `consts`) in 8-lane vectors, for kernels that update
+/// weights straight from the gradient in their registers ([`adam_lanes`]).
+#[cfg(target_arch = "x86_64")]
+pub struct AdamLanes([std::arch::x86_64::__m256; 6]);
+
+#[cfg(target_arch = "x86_64")]
+impl AdamLanes {
+    /// The constants broadcast.
+    ///
+    /// # Safety
+    /// The CPU must have AVX.
+    #[target_feature(enable = "avx")]
+    pub unsafe fn new(consts: [f32; 6]) -> Self {
+        AdamLanes(consts.map(|c| std::arch::x86_64::_mm256_set1_ps(c)))
+    }
+}
+
+/// [`adam_apply`] on 8 consecutive weights at `p` with the gradient `g` in a register and the
+/// moments at `m`, `v`: the same IEEE operations in the same order as the scalar loop (no
+/// fused multiply-add), so the same bits.
+///
+/// # Safety
+/// `p`, `m` and `v` must each point to 8 writable floats; the CPU must have AVX.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx")]
+#[inline]
+pub unsafe fn adam_lanes(p: *mut f32, g: std::arch::x86_64::__m256, m: *mut f32, v: *mut f32, c: &AdamLanes) {
+    use std::arch::x86_64::*;
+    let [w1, b2, w2, bc2s, eps, neg_step_size] = c.0;
+    // SAFETY: the caller's contract: 8 floats at each pointer, AVX.
+    unsafe {
+        let m1 = _mm256_loadu_ps(m);
+        let m1 = _mm256_add_ps(m1, _mm256_mul_ps(w1, _mm256_sub_ps(g, m1)));
+        let v1 = _mm256_add_ps(_mm256_mul_ps(_mm256_loadu_ps(v), b2), _mm256_mul_ps(_mm256_mul_ps(w2, g), g));
+        let denom = _mm256_add_ps(_mm256_div_ps(_mm256_sqrt_ps(v1), bc2s), eps);
+        let p1 = _mm256_add_ps(_mm256_loadu_ps(p), _mm256_div_ps(_mm256_mul_ps(neg_step_size, m1), denom));
+        _mm256_storeu_ps(m, m1);
+        _mm256_storeu_ps(v, v1);
+        _mm256_storeu_ps(p, p1);
+    }
+}
+
 /// [`adam_scalar`] compiled for AVX-512F (the compiler vectorises the loop; Rust never
 /// contracts `a * b + c` into a fused multiply-add, so the results are the scalar ones).
 #[cfg(target_arch = "x86_64")]
@@ -47,4 +89,37 @@ unsafe fn adam_avx512(p: &mut [f32], g: &[f32], m: &mut [f32], v: &mut [f32], co
 #[target_feature(enable = "avx2")]
 unsafe fn adam_avx2(p: &mut [f32], g: &[f32], m: &mut [f32], v: &mut [f32], consts: [f32; 6]) {
     adam_scalar(p, g, m, v, consts)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    #[cfg(target_arch = "x86_64")]
+    fn the_lanes_give_the_scalar_bits() {
+        if !std::arch::is_x86_feature_detected!("avx") {
+            return;
+        }
+        let n = 64;
+        let g: Vec<f32> = (0..n).map(|i| ((i * 37 % 101) as f32 - 50.0) * 1e-3).collect();
+        let p0: Vec<f32> = (0..n).map(|i| ((i * 13 % 29) as f32 - 14.0) * 1e-2).collect();
+        let m0: Vec<f32> = (0..n).map(|i| ((i * 7 % 31) as f32 - 15.0) * 1e-4).collect();
+        let v0: Vec<f32> = (0..n).map(|i| (i % 5) as f32 * 1e-7).collect();
+        let consts = crate::train::adam::adam_consts(3e-4, 7);
+        let (mut p, mut m, mut v) = (p0.clone(), m0.clone(), v0.clone());
+        adam_scalar(&mut p, &g, &mut m, &mut v, consts);
+        let (mut pl, mut ml, mut vl) = (p0, m0, v0);
+        // SAFETY: AVX checked above; every pointer has 8 floats from its offset.
+        unsafe {
+            let c = AdamLanes::new(consts);
+            for o in (0..n).step_by(8) {
+                let gv = std::arch::x86_64::_mm256_loadu_ps(g.as_ptr().add(o));
+                adam_lanes(pl.as_mut_ptr().add(o), gv, ml.as_mut_ptr().add(o), vl.as_mut_ptr().add(o), &c);
+            }
+        }
+        assert_eq!(pl, p);
+        assert_eq!(ml, m);
+        assert_eq!(vl, v);
+    }
 }

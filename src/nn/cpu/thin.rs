@@ -1,38 +1,119 @@
 //! Products with a thin batch, for training's host step (`crate::train::step`): a linear
-//! layer's forward `y = x W + b` and its whole backward in one pass over the weight,
-//! for `x` of a few dozen rows against weights of millions of elements.
+//! layer's forward `y = x W + b` and its whole backward (`dX`, `dW` and the update of `W`)
+//! in one pass over the weight, for `x` of a few dozen rows against weights of millions of
+//! elements, the weight held in the [`Tiled`] layout.
 //!
-//! Why not the general GEMMs: with 32 rows the products are short on reuse, so what costs
-//! is moving the weight, not multiplying it. The `gemm` crate (the [`super::strided`] path,
-//! the fallback here) packs both operands into panels on every call, including the
-//! `dY` of a layer once per block of `dW` rows, and reads `W` twice in the backward (for
-//! `dX`, then for Adam). Here:
-//! - the forward copies `W` 16 columns by 256 rows at a time into an L1 panel, used by every
-//!   row of `x` before the next (the models' rows are a power of two of floats apart: read
-//!   in place, a panel's rows would share one L1 set); the next panel's lines are prefetched;
-//! - the backward walks `W` once, 4 rows at a time: for those rows it computes their
-//!   columns of `dX` (dot products of each row with every row of `dY`, with the weight
-//!   as it was), then their rows of `dW = Xᵀ dY` into an L1-sized buffer, then hands
-//!   both the rows and their gradient to the caller (Adam updates them in place), so
-//!   the weight and its moments cross the memory bus once a step and the gradient never;
-//!   the next rows are prefetched while these are computed.
+//! Why a layout of their own: with 32 rows each weight element meets only 32 products, so
+//! what costs is bringing the weight (and, in the backward, Adam's two moments) from memory,
+//! not multiplying it. Row-major, the 16 columns a tile needs are one 64-byte line in each of
+//! 64 rows 4 KiB apart: 64 pages, lines the hardware prefetcher does not see coming, each row a
+//! separate DRAM page, so a kernel waits on memory between its FMAs. Tiled, every tile is 4 KiB
+//! contiguous and a pass over the weight is one sequential stream: on a 2-core Zen 3 the
+//! backward of the widest layer (`[32, 8192] x [8192, 1024]`, with Adam) runs in about 60 % of
+//! the time it takes row-major with the same arithmetic.
+//! - the forward walks each thread's columns block of rows by block: a tile (`KC x 16`) is
+//!   used by every row of `x` (6 at a time: 12 accumulators) while the tiles a few steps on
+//!   are prefetched;
+//! - the backward walks the weight once, a block of rows per task: for each tile it computes
+//!   the tile's share of `dX` (6 rows x 16 batch rows of accumulators, from the weight as it
+//!   was), then `dW` of 6 rows x 16 columns in registers, hands those 96 gradients straight to
+//!   the update (Adam in place, or a copy), and prefetches the next tile of the weight and of
+//!   each moment: the weight and its moments cross the memory bus once a step, the gradient
+//!   never.
 //!
-//! Every routine is AVX2 + FMA with scalar tails; [`available`] says whether it may run
-//! (elsewhere the caller keeps the `gemm` crate path).
+//! Every routine is AVX2 + FMA; [`available`] says whether it may run (elsewhere the caller
+//! keeps the `gemm` crate path, row-major).
 
 use rayon::prelude::*;
+use std::arch::x86_64::*;
+
+use super::adam::{AdamLanes, adam_lanes};
 
 /// Whether this CPU runs these kernels (AVX2 + FMA).
 pub fn available() -> bool {
     super::isa::avx2()
 }
 
-/// Rows of `W` per forward panel: 256 x 16 floats (16 KiB) stay in L1 while every row of `x`
-/// uses them.
-const KB: usize = 256;
+/// Rows of a block: a tile (`KC x 16` floats, 4 KiB) and the block's share of `x` and of the
+/// input gradient stay in L1 while the block's tiles go by.
+pub const KC: usize = 64;
 
-/// Floats of a backward block's `dW` rows: 16 KiB, in L1 when Adam reads them.
-const BLOCK: usize = 4096;
+/// Columns of a tile (two 8-lane vectors).
+const TW: usize = 16;
+
+/// Rows of `W` a register tile covers (6 x 2 vectors: 12 accumulators, 3 registers to spare).
+const RG: usize = 6;
+
+/// A `[k, n]` weight stored tile by tile: blocks of [`KC`] rows (the last may be shorter), each
+/// block's columns in tiles of 16 (the last padded with zeros), each tile's rows contiguous
+/// (`[KC][16]`), the tiles of a block one after the other and the blocks one after the other.
+///
+/// The padding columns stay zero through training: their gradient is zero, and Adam moves a
+/// weight with a zero gradient and zero moments by `0 / eps`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Tiled {
+    /// Rows (the layer's inputs).
+    pub k: usize,
+    /// Columns (the layer's outputs).
+    pub n: usize,
+}
+
+impl Tiled {
+    /// Tiles per block of rows.
+    pub fn tiles(&self) -> usize {
+        self.n.div_ceil(TW)
+    }
+
+    /// Floats of the tiled weight (padding included).
+    pub fn len(&self) -> usize {
+        self.k * self.tiles() * TW
+    }
+
+    /// Whether the weight has no element.
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+
+    /// Where row `i`, column `j` is stored.
+    pub fn offset(&self, i: usize, j: usize) -> usize {
+        let kb = i / KC * KC;
+        let rb = KC.min(self.k - kb);
+        kb * self.tiles() * TW + j / TW * rb * TW + (i - kb) * TW + j % TW
+    }
+
+    /// A row-major `[k, n]` weight, tiled.
+    ///
+    /// # Panics
+    /// When `w` is not `k x n`.
+    pub fn tile(&self, w: &[f32]) -> Vec<f32> {
+        assert_eq!(w.len(), self.k * self.n, "Tiled::tile: {} values for [{}, {}]", w.len(), self.k, self.n);
+        let mut out = vec![0.0f32; self.len()];
+        for i in 0..self.k {
+            for (j, v) in w[i * self.n..(i + 1) * self.n].iter().enumerate() {
+                out[self.offset(i, j)] = *v;
+            }
+        }
+        out
+    }
+
+    /// A tiled weight, row-major `[k, n]` (the padding dropped).
+    ///
+    /// # Panics
+    /// When `t` is not [`Tiled::len`] long.
+    pub fn untile(&self, t: &[f32]) -> Vec<f32> {
+        assert_eq!(t.len(), self.len(), "Tiled::untile: {} values for [{}, {}] tiled", t.len(), self.k, self.n);
+        let mut out = Vec::with_capacity(self.k * self.n);
+        for i in 0..self.k {
+            out.extend((0..self.n).map(|j| t[self.offset(i, j)]));
+        }
+        out
+    }
+
+    /// The blocks of rows: `(first row, rows)`.
+    fn blocks(&self) -> impl Iterator<Item = (usize, usize)> + '_ {
+        (0..self.k).step_by(KC).map(|kb| (kb, KC.min(self.k - kb)))
+    }
+}
 
 /// A pointer the tasks of one call share; each writes only its own disjoint part.
 #[derive(Clone, Copy)]
@@ -42,435 +123,386 @@ unsafe impl Send for Shared {}
 // SAFETY: as above.
 unsafe impl Sync for Shared {}
 
-/// `y[m, n] = x[m, k] · w[k, n] + bias[n]`, all row-major; columns split over the rayon pool.
+/// Whether a product is worth splitting across the pool (below this, rayon costs more than it saves).
+fn parallel(m: usize, k: usize, n: usize) -> bool {
+    m * n * k >= 1 << 20
+}
+
+/// `y[m, n] = x[m, k] · w + bias[n]`, `x` and `y` row-major, `w` tiled as `layout`; the
+/// columns are split over the rayon pool.
 ///
 /// # Panics
 /// When a slice is shorter than its shape, or the CPU lacks AVX2 + FMA ([`available`]).
-pub fn forward(x: &[f32], m: usize, w: &[f32], k: usize, n: usize, bias: &[f32], y: &mut [f32]) {
-    assert!(x.len() >= m * k && w.len() >= k * n && bias.len() >= n && y.len() >= m * n, "thin::forward: operands shorter than [{m}, {k}] x [{k}, {n}]");
+pub fn forward(x: &[f32], m: usize, w: &[f32], layout: Tiled, bias: &[f32], y: &mut [f32]) {
+    let Tiled { k, n } = layout;
+    assert!(x.len() >= m * k && w.len() == layout.len() && bias.len() >= n && y.len() >= m * n, "thin::forward: operands do not match [{m}, {k}] x [{k}, {n}]");
     assert!(available(), "thin::forward needs AVX2 + FMA");
     if m == 0 || n == 0 {
         return;
     }
-    let tasks = if m * n * k >= 1 << 20 { rayon::current_num_threads().min(n.div_ceil(16)) } else { 1 };
-    let cols = n.div_ceil(tasks).div_ceil(16) * 16;
+    let tiles = layout.tiles();
+    let tasks = if parallel(m, k, n) { rayon::current_num_threads().min(tiles) } else { 1 };
+    let per = tiles.div_ceil(tasks);
     let yp = Shared(y.as_mut_ptr());
-    (0..n.div_ceil(cols)).into_par_iter().for_each(|t| {
-        let (j0, j1) = (t * cols, ((t + 1) * cols).min(n));
-        // SAFETY: AVX2 + FMA checked above; task t writes only columns j0..j1 of y, which
-        // is m x n (checked above), and reads x, w, bias within their checked lengths.
-        unsafe { forward_cols(x, m, w, k, n, bias, { yp }.0, j0, j1) }
+    (0..tiles.div_ceil(per)).into_par_iter().for_each(|t| {
+        let (p0, p1) = (t * per, ((t + 1) * per).min(tiles));
+        // SAFETY: AVX2 + FMA checked above; task t writes only columns 16 p0..min(16 p1, n) of
+        // y (m x n, checked above) and reads x, w and bias within their checked lengths.
+        unsafe { forward_tiles(x, m, w, layout, bias, { yp }.0, p0, p1) }
     });
 }
 
-/// Columns `j0..j1` of [`forward`]. Both operands are copied into small contiguous buffers
-/// first: rows of `x` and of `w` are a power of two of floats apart in the models (4 KiB for
-/// 1024 columns), so read in place every row of a panel would fall in one L1 set and evict
-/// the others.
+/// Tiles `p0..p1` (columns `16 p0..16 p1`) of [`forward`].
 #[target_feature(enable = "avx2,fma")]
 #[allow(clippy::too_many_arguments)]
-unsafe fn forward_cols(x: &[f32], m: usize, w: &[f32], k: usize, n: usize, bias: &[f32], y: *mut f32, j0: usize, j1: usize) {
+unsafe fn forward_tiles(x: &[f32], m: usize, w: &[f32], layout: Tiled, bias: &[f32], y: *mut f32, p0: usize, p1: usize) {
+    let Tiled { k, n } = layout;
+    let tiles = layout.tiles();
+    // The task's columns accumulate here, 16 per tile: [p1 - p0][m][16], in L2 (y itself has
+    // rows a power of two of floats apart, which would share L1 sets).
+    let width = (p1 - p0) * TW;
+    let mut acc = vec![0.0f32; m * width];
+    for (t, a) in acc.chunks_exact_mut(m * TW).enumerate() {
+        for row in a.chunks_exact_mut(TW) {
+            for (c, v) in row.iter_mut().enumerate() {
+                let j = (p0 + t) * TW + c;
+                *v = if j < n { bias[j] } else { 0.0 };
+            }
+        }
+    }
+    // The block's rows of x, transposed: xt[i * m + r] = x[r, kb + i].
+    let mut xt = vec![0.0f32; KC * m];
+    let wp = w.as_ptr();
     // SAFETY: the caller's contract: every offset is inside its operand, the CPU has AVX2 + FMA.
     unsafe {
-        let (x, w, bias) = (x.as_ptr(), w.as_ptr(), bias.as_ptr());
-        if k == 0 {
+        for (kb, rb) in layout.blocks() {
             for r in 0..m {
-                for j in j0..j1 {
-                    *y.add(r * n + j) = *bias.add(j);
+                for i in 0..rb {
+                    xt[i * m + r] = x[r * k + kb + i];
                 }
             }
-            return;
+            let block = kb * tiles * TW;
+            for p in p0..p1 {
+                let tile = wp.add(block + p * rb * TW);
+                // Two tiles on, in the order this task goes: the rest of the block, then the next one.
+                let ahead = if p + 2 < p1 {
+                    Some(tile.add(2 * rb * TW))
+                } else if kb + rb < k {
+                    let (nb, nrb) = (kb + rb, KC.min(k - kb - rb));
+                    Some(wp.add(nb * tiles * TW + (p0 + (p + 2 - p1).min(p1 - p0 - 1)) * nrb * TW))
+                } else {
+                    None
+                };
+                let out = acc.as_mut_ptr().add((p - p0) * m * TW);
+                forward_tile_rows(xt.as_ptr(), m, tile, rb, out, ahead);
+            }
         }
-        // x's columns kb..ke, transposed: xt[kk * m + r].
-        let mut xt = vec![0.0f32; KB.min(k) * m];
-        // One panel of w: rows kb..ke, 16 columns, contiguous.
-        let mut panel = vec![0.0f32; KB.min(k) * 16];
-        for kb in (0..k).step_by(KB) {
-            let ke = (kb + KB).min(k);
+        for (t, a) in acc.chunks_exact(m * TW).enumerate() {
+            let j0 = (p0 + t) * TW;
+            let cols = TW.min(n - j0);
             for r in 0..m {
-                for kk in kb..ke {
-                    xt[(kk - kb) * m + r] = *x.add(r * k + kk);
-                }
-            }
-            let mut j = j0;
-            while j + 16 <= j1 {
-                pack_panel::<2>(w, n, j, kb, ke, panel.as_mut_ptr());
-                forward_panel::<2>(xt.as_ptr(), m, panel.as_ptr(), n, bias, y, j, kb, ke);
-                j += 16;
-            }
-            if j + 8 <= j1 {
-                pack_panel::<1>(w, n, j, kb, ke, panel.as_mut_ptr());
-                forward_panel::<1>(xt.as_ptr(), m, panel.as_ptr(), n, bias, y, j, kb, ke);
-                j += 8;
-            }
-            for jj in j..j1 {
-                for r in 0..m {
-                    let mut acc = if kb == 0 { *bias.add(jj) } else { *y.add(r * n + jj) };
-                    for kk in kb..ke {
-                        acc += xt[(kk - kb) * m + r] * *w.add(kk * n + jj);
-                    }
-                    *y.add(r * n + jj) = acc;
-                }
+                std::ptr::copy_nonoverlapping(a.as_ptr().add(r * TW), y.add(r * n + j0), cols);
             }
         }
     }
 }
 
-/// `out[(kk - kb) * 8C + c] = w[kk, j + c]` for rows `kb..ke`; the next panel's lines are
-/// prefetched into L2 meanwhile (the same rows, 8C columns on).
+/// One tile (`rb` rows of 16 columns) against every row of `x` (`xt` `[rb][m]`), added to
+/// `out` `[m][16]`; `ahead`'s `rb` lines are prefetched meanwhile, spread over the row groups.
 #[target_feature(enable = "avx2,fma")]
 #[inline]
-unsafe fn pack_panel<const C: usize>(w: *const f32, n: usize, j: usize, kb: usize, ke: usize, out: *mut f32) {
-    use std::arch::x86_64::*;
+unsafe fn forward_tile_rows(xt: *const f32, m: usize, tile: *const f32, rb: usize, out: *mut f32, ahead: Option<*const f32>) {
     // SAFETY: the caller's contract: every offset is inside its operand, the CPU has AVX2 + FMA.
     unsafe {
-        for kk in kb..ke {
-            let wp = w.add(kk * n + j);
-            _mm_prefetch::<_MM_HINT_T1>(wp.add(8 * C).cast());
-            for c in 0..C {
-                _mm256_storeu_ps(out.add((kk - kb) * 8 * C + 8 * c), _mm256_loadu_ps(wp.add(8 * c)));
-            }
-        }
-    }
-}
-
-/// A packed panel (rows `kb..ke`, `8C` columns from `j`) against every row of `x`, four at a time.
-#[target_feature(enable = "avx2,fma")]
-#[inline]
-#[allow(clippy::too_many_arguments)]
-unsafe fn forward_panel<const C: usize>(xt: *const f32, m: usize, panel: *const f32, n: usize, bias: *const f32, y: *mut f32, j: usize, kb: usize, ke: usize) {
-    // SAFETY: the caller's contract: every offset is inside its operand, the CPU has AVX2 + FMA.
-    unsafe {
+        let groups = m.div_ceil(RG);
         let mut r = 0;
-        while r + 4 <= m {
-            forward_tile::<4, C>(xt, m, panel, n, bias, y, r, j, kb, ke);
-            r += 4;
-        }
-        match m - r {
-            3 => forward_tile::<3, C>(xt, m, panel, n, bias, y, r, j, kb, ke),
-            2 => forward_tile::<2, C>(xt, m, panel, n, bias, y, r, j, kb, ke),
-            1 => forward_tile::<1, C>(xt, m, panel, n, bias, y, r, j, kb, ke),
-            _ => {}
+        let mut g = 0;
+        while r < m {
+            if let Some(a) = ahead {
+                for l in rb * g / groups..rb * (g + 1) / groups {
+                    _mm_prefetch::<_MM_HINT_T0>(a.add(l * TW).cast());
+                }
+            }
+            match m - r {
+                1 => forward_tile::<1>(xt, m, tile, rb, out, r),
+                2 => forward_tile::<2>(xt, m, tile, rb, out, r),
+                3 => forward_tile::<3>(xt, m, tile, rb, out, r),
+                4 => forward_tile::<4>(xt, m, tile, rb, out, r),
+                5 => forward_tile::<5>(xt, m, tile, rb, out, r),
+                _ => forward_tile::<RG>(xt, m, tile, rb, out, r),
+            }
+            r += RG.min(m - r);
+            g += 1;
         }
     }
 }
 
-/// `y[r..r + R, j..j + 8C] (+)= x[r..r + R, kb..ke] · w[kb..ke, j..j + 8C]` from the packed
-/// operands, starting from the bias on the first block of rows.
+/// `out[r..r + R, 0..16] += x[r..r + R, block] · tile`.
 #[target_feature(enable = "avx2,fma")]
 #[inline]
-#[allow(clippy::too_many_arguments)]
-unsafe fn forward_tile<const R: usize, const C: usize>(xt: *const f32, m: usize, panel: *const f32, n: usize, bias: *const f32, y: *mut f32, r: usize, j: usize, kb: usize, ke: usize) {
-    use std::arch::x86_64::*;
+unsafe fn forward_tile<const R: usize>(xt: *const f32, m: usize, tile: *const f32, rb: usize, out: *mut f32, r: usize) {
     // SAFETY: the caller's contract: every offset is inside its operand, the CPU has AVX2 + FMA.
     unsafe {
-        let mut acc = [[_mm256_setzero_ps(); C]; R];
+        let mut acc = [[_mm256_setzero_ps(); 2]; R];
         for (i, row) in acc.iter_mut().enumerate() {
-            for (c, a) in row.iter_mut().enumerate() {
-                *a = if kb == 0 { _mm256_loadu_ps(bias.add(j + 8 * c)) } else { _mm256_loadu_ps(y.add((r + i) * n + j + 8 * c)) };
-            }
+            row[0] = _mm256_loadu_ps(out.add((r + i) * TW));
+            row[1] = _mm256_loadu_ps(out.add((r + i) * TW + 8));
         }
-        for kk in 0..ke - kb {
-            let wp = panel.add(kk * 8 * C);
-            let mut wv = [_mm256_setzero_ps(); C];
-            for (c, v) in wv.iter_mut().enumerate() {
-                *v = _mm256_loadu_ps(wp.add(8 * c));
-            }
+        for kk in 0..rb {
+            let w0 = _mm256_loadu_ps(tile.add(kk * TW));
+            let w1 = _mm256_loadu_ps(tile.add(kk * TW + 8));
             for (i, row) in acc.iter_mut().enumerate() {
                 let b = _mm256_broadcast_ss(&*xt.add(kk * m + r + i));
-                for (a, v) in row.iter_mut().zip(&wv) {
-                    *a = _mm256_fmadd_ps(b, *v, *a);
-                }
+                row[0] = _mm256_fmadd_ps(b, w0, row[0]);
+                row[1] = _mm256_fmadd_ps(b, w1, row[1]);
             }
         }
         for (i, row) in acc.iter().enumerate() {
-            for (c, a) in row.iter().enumerate() {
-                _mm256_storeu_ps(y.add((r + i) * n + j + 8 * c), *a);
-            }
+            _mm256_storeu_ps(out.add((r + i) * TW), row[0]);
+            _mm256_storeu_ps(out.add((r + i) * TW + 8), row[1]);
         }
     }
 }
 
-/// The backward of `y = x w + b` for the upstream gradient `dy` (`x` `[m, k]`, `w` `[k, n]`,
-/// `dy` `[m, n]`), block of rows of `w` by block, on the rayon pool:
-/// - `dxt[i, r] = Σ_j w[i, j] dy[r, j]` for the first `dx_rows` rows (the input gradient,
-///   transposed: `[dx_rows, m]`), from `w` before `update` sees it;
-/// - `update(w_rows, g_rows, aux_rows)` for consecutive rows of `w`, with their gradient
-///   `g[i, j] = Σ_r x[r, i] dy[r, j]` and the same rows of each `aux` slice (Adam's moments, or
-///   a buffer that collects the gradient); it may change `w_rows` and `aux_rows`.
+/// What the backward does with each weight's gradient as soon as it is computed.
+pub enum Update<'a> {
+    /// Adam's update of the weight in place ([`super::adam::adam_apply`]'s arithmetic), with
+    /// its moments `m` and `v` (tiled like the weight) and constants.
+    Adam { m: &'a mut [f32], v: &'a mut [f32], consts: [f32; 6] },
+    /// The gradient written to the slice (tiled like the weight); the weight is left as it is.
+    Store(&'a mut [f32]),
+}
+
+/// The backward of `y = x w + b` for the upstream gradient `dy` (`x` `[m, k]`, `dy` `[m, n]`,
+/// row-major; `w` tiled as `layout`), a block of rows per task on the rayon pool:
+/// - `dx[r, i] = Σ_j w[i, j] dy[r, j]` for the first `dx_rows` rows of `w` (the input
+///   gradient `[m, dx_rows]`, row-major), from `w` before the update;
+/// - the gradient `g[i, j] = Σ_r x[r, i] dy[r, j]` of every weight, handed to `update`.
 ///
 /// # Panics
-/// When a slice is shorter than its shape, an `aux` slice is not as long as `w`, or the CPU
-/// lacks AVX2 + FMA.
+/// When a slice is shorter than its shape, `w` or an update slice is not [`Tiled::len`] long,
+/// or the CPU lacks AVX2 + FMA.
 #[allow(clippy::too_many_arguments)]
-pub fn backward<const A: usize>(
-    x: &[f32],
-    dy: &[f32],
-    m: usize,
-    k: usize,
-    n: usize,
-    w: &mut [f32],
-    aux: [&mut [f32]; A],
-    dxt: &mut [f32],
-    dx_rows: usize,
-    update: impl Fn(&mut [f32], &[f32], [&mut [f32]; A]) + Sync,
-) {
-    assert!(x.len() >= m * k && dy.len() >= m * n && w.len() == k * n && dx_rows <= k && dxt.len() >= dx_rows * m, "thin::backward: operands do not match [{m}, {k}] x [{k}, {n}]");
-    assert!(aux.iter().all(|a| a.len() == w.len()), "thin::backward: an aux slice is not as long as the weight");
+pub fn backward(x: &[f32], dy: &[f32], m: usize, w: &mut [f32], layout: Tiled, dx: &mut [f32], dx_rows: usize, update: Update) {
+    let Tiled { k, n } = layout;
+    assert!(x.len() >= m * k && dy.len() >= m * n && w.len() == layout.len() && dx_rows <= k && dx.len() >= m * dx_rows, "thin::backward: operands do not match [{m}, {k}] x [{k}, {n}]");
+    let (aux, consts) = match update {
+        Update::Adam { m: first, v: second, consts } => ([Some(first), Some(second)], Some(consts)),
+        Update::Store(g) => ([Some(g), None], None),
+    };
+    assert!(aux.iter().flatten().all(|a| a.len() == w.len()), "thin::backward: an update slice is not as long as the weight");
     assert!(available(), "thin::backward needs AVX2 + FMA");
-    if k == 0 || n == 0 {
+    if k == 0 || n == 0 || m == 0 {
         return;
     }
-    // A multiple of the gradient's 4-row tiles.
-    let rows = (BLOCK / n).max(4) / 4 * 4;
-    let blocks = k.div_ceil(rows);
-    // Several blocks per task: a task of one block would cost rayon more than the block.
-    let tasks = if m * n * k >= 1 << 20 { (rayon::current_num_threads() * 4).min(blocks) } else { 1 };
-    let per_task = blocks.div_ceil(tasks);
-    let dyp = pack_columns(dy, m, n);
-    let (wp, dp) = (Shared(w.as_mut_ptr()), Shared(dxt.as_mut_ptr()));
-    // The tasks reach aux through these pointers only; `aux` itself is not used again.
-    let ap: [Shared; A] = std::array::from_fn(|i| Shared(aux[i].as_mut_ptr()));
-    (0..blocks.div_ceil(per_task)).into_par_iter().for_each(|t| {
-        let mut g = vec![0.0f32; rows * n];
-        let mut xb = vec![0.0f32; 4 * m];
-        for b in t * per_task..((t + 1) * per_task).min(blocks) {
-            let (i0, i1) = (b * rows, ((b + 1) * rows).min(k));
-            let len = (i1 - i0) * n;
-            // SAFETY: block b owns rows i0..i1 of w and of every aux slice (all k x n, checked
-            // above) and rows i0..min(i1, dx_rows) of dxt; no other block touches them. AVX2 +
-            // FMA was checked above; x and dy are read within their checked lengths.
-            unsafe {
-                let w_rows = std::slice::from_raw_parts_mut({ wp }.0.add(i0 * n), len);
-                if i0 < dx_rows {
-                    dx_rows_avx2(w_rows, dy, m, n, { dp }.0.add(i0 * m), dx_rows.min(i1) - i0);
-                }
-                // The next block's rows of w and aux come from memory meanwhile (Adam is bound by
-                // their traffic, the gradient by the FMAs: prefetched, the two overlap).
-                let next = (i1 < k).then(|| {
-                    let len = (((b + 2) * rows).min(k) - i1) * n;
-                    let mut p = vec![(wp.0.add(i1 * n).cast_const(), len)];
-                    p.extend(ap.iter().map(|a| (a.0.add(i1 * n).cast_const(), len)));
-                    p
-                });
-                grad_rows_avx2(x, &dyp, dy, m, k, n, i0, i1, &mut g[..len], &mut xb, next.as_deref().unwrap_or(&[]));
-                let aux_rows: [&mut [f32]; A] = std::array::from_fn(|a| std::slice::from_raw_parts_mut({ ap[a] }.0.add(i0 * n), len));
-                update(w_rows, &g[..len], aux_rows);
-            }
+    let tiles = layout.tiles();
+    // The batch rows in vectors for dX (zero rows pad to a multiple of 8).
+    let mp = m.div_ceil(8) * 8;
+    // dy by tiles, twice: [tile][r][16] for dW (a row of dy per FMA step) and [tile][c][mp]
+    // for dX (the batch rows of one column as vectors); zero in the padding.
+    let mut dyp = vec![0.0f32; tiles * m * TW];
+    let mut dyt = vec![0.0f32; tiles * TW * mp];
+    for r in 0..m {
+        for j in 0..n {
+            let (p, c) = (j / TW, j % TW);
+            dyp[(p * m + r) * TW + c] = dy[r * n + j];
+            dyt[(p * TW + c) * mp + r] = dy[r * n + j];
         }
+    }
+    let ctx = Ctx { x, m, mp, layout, dyp: &dyp, dyt: &dyt, dx_rows };
+    let (wp, dp) = (Shared(w.as_mut_ptr()), Shared(dx.as_mut_ptr()));
+    let [a0, a1] = aux.map(|a| a.map(|a| Shared(a.as_mut_ptr())));
+    let lanes = consts.map(|c| {
+        // SAFETY: AVX2 checked above.
+        unsafe { AdamLanes::new(c) }
     });
-}
-
-/// `out[i, r] = Σ_j w[i, j] dy[r, j]` for the `rows` first rows of `w` (row stride `n`) and
-/// every row `r` of `dy` (`out`'s row stride `m`).
-#[target_feature(enable = "avx2,fma")]
-unsafe fn dx_rows_avx2(w: &[f32], dy: &[f32], m: usize, n: usize, out: *mut f32, rows: usize) {
-    // SAFETY: the caller's contract: every offset is inside its operand, the CPU has AVX2 + FMA.
-    unsafe {
-        let (w, dy) = (w.as_ptr(), dy.as_ptr());
-        let mut i = 0;
-        while i + 4 <= rows {
-            dx_rows_r::<4>(w, dy, m, n, out, i);
-            i += 4;
+    let blocks: Vec<(usize, usize)> = layout.blocks().collect();
+    let run = |&(kb, rb): &(usize, usize)| {
+        // SAFETY: block (kb, rb) owns rows kb..kb + rb of w and of each update slice (all
+        // layout.len() long, checked above: the block's tiles are one contiguous range) and
+        // columns kb..min(kb + rb, dx_rows) of dx; no other block touches them. AVX2 + FMA was
+        // checked above; x and dy are read within their checked lengths.
+        unsafe {
+            let target = match (&lanes, a0, a1) {
+                (Some(l), Some(m), Some(v)) => Target::Adam { m: m.0, v: v.0, lanes: l },
+                (_, Some(g), _) => Target::Store(g.0),
+                _ => unreachable!("an update always has its slices"),
+            };
+            backward_block(&ctx, kb, rb, { wp }.0, { dp }.0, target)
         }
-        match rows - i {
-            3 => dx_rows_r::<3>(w, dy, m, n, out, i),
-            2 => dx_rows_r::<2>(w, dy, m, n, out, i),
-            1 => dx_rows_r::<1>(w, dy, m, n, out, i),
-            _ => {}
-        }
+    };
+    if parallel(m, k, n) {
+        blocks.par_iter().for_each(run);
+    } else {
+        blocks.iter().for_each(run);
     }
 }
 
-/// Rows `i..i + RW` of [`dx_rows_avx2`], three rows of `dy` at a time.
-#[target_feature(enable = "avx2,fma")]
-#[inline]
-unsafe fn dx_rows_r<const RW: usize>(w: *const f32, dy: *const f32, m: usize, n: usize, out: *mut f32, i: usize) {
-    // SAFETY: the caller's contract: every offset is inside its operand, the CPU has AVX2 + FMA.
-    unsafe {
-        let mut r = 0;
-        while r + 3 <= m {
-            dx_tile::<RW, 3>(w, dy, m, n, out, i, r);
-            r += 3;
-        }
-        match m - r {
-            2 => dx_tile::<RW, 2>(w, dy, m, n, out, i, r),
-            1 => dx_tile::<RW, 1>(w, dy, m, n, out, i, r),
-            _ => {}
-        }
-    }
-}
-
-/// The `RW x RD` dot products of rows `i..` of `w` with rows `r..` of `dy`.
-#[target_feature(enable = "avx2,fma")]
-#[inline]
-unsafe fn dx_tile<const RW: usize, const RD: usize>(w: *const f32, dy: *const f32, m: usize, n: usize, out: *mut f32, i: usize, r: usize) {
-    // SAFETY: the caller's contract: every offset is inside its operand, the CPU has AVX2 + FMA.
-    unsafe {
-        use std::arch::x86_64::*;
-        let mut acc = [[_mm256_setzero_ps(); RD]; RW];
-        let mut j = 0;
-        while j + 8 <= n {
-            let mut d = [_mm256_setzero_ps(); RD];
-            for (q, v) in d.iter_mut().enumerate() {
-                *v = _mm256_loadu_ps(dy.add((r + q) * n + j));
-            }
-            for (a, row) in acc.iter_mut().enumerate() {
-                let wv = _mm256_loadu_ps(w.add((i + a) * n + j));
-                for (s, v) in row.iter_mut().zip(&d) {
-                    *s = _mm256_fmadd_ps(wv, *v, *s);
-                }
-            }
-            j += 8;
-        }
-        for (a, row) in acc.iter().enumerate() {
-            for (q, s) in row.iter().enumerate() {
-                let mut t = hsum(*s);
-                for jj in j..n {
-                    t += *w.add((i + a) * n + jj) * *dy.add((r + q) * n + jj);
-                }
-                *out.add((i + a) * m + r + q) = t;
-            }
-        }
-    }
-}
-
-/// The sum of a vector's 8 lanes.
-#[target_feature(enable = "avx2,fma")]
-#[inline]
-fn hsum(v: std::arch::x86_64::__m256) -> f32 {
-    use std::arch::x86_64::*;
-    let s = _mm_add_ps(_mm256_castps256_ps128(v), _mm256_extractf128_ps::<1>(v));
-    let s = _mm_add_ps(s, _mm_movehl_ps(s, s));
-    let s = _mm_add_ss(s, _mm_shuffle_ps::<0b01>(s, s));
-    _mm_cvtss_f32(s)
-}
-
-/// Columns of the gradient tiles: three vectors.
-const TW: usize = 24;
-
-/// `dy` `[m, n]` in column tiles of [`TW`], each `[m, TW]` contiguous, then the last whole
-/// 8-column tiles the same way (the columns after those are read from `dy` itself). Rows of
-/// `dy` are a power of two apart in the models: in place, the `m` rows of one tile would share
-/// an L1 set.
-fn pack_columns(dy: &[f32], m: usize, n: usize) -> Vec<f32> {
-    let (wide, narrow) = (n / TW, (n % TW) / 8);
-    let mut out = Vec::with_capacity(m * (wide * TW + narrow * 8));
-    for t in 0..wide {
-        for r in 0..m {
-            out.extend_from_slice(&dy[r * n + t * TW..r * n + (t + 1) * TW]);
-        }
-    }
-    for t in 0..narrow {
-        let j = wide * TW + t * 8;
-        for r in 0..m {
-            out.extend_from_slice(&dy[r * n + j..r * n + j + 8]);
-        }
-    }
-    out
-}
-
-/// `g[i - i0, j] = Σ_r x[r, i] dy[r, j]` for rows `i0..i1` (`g` row-major `[i1 - i0, n]`), with
-/// `dy` as [`pack_columns`] gives it (`dyp`) and as it is (for the scalar columns); `xb` holds
-/// four columns of `x` at a time, `[m, 4]`.
-#[target_feature(enable = "avx2,fma")]
-#[allow(clippy::too_many_arguments)]
-unsafe fn grad_rows_avx2(
-    x: &[f32],
-    dyp: &[f32],
-    dy: &[f32],
+/// What every block of one [`backward`] call reads.
+struct Ctx<'a> {
+    x: &'a [f32],
     m: usize,
-    k: usize,
-    n: usize,
-    i0: usize,
-    i1: usize,
-    g: &mut [f32],
-    xb: &mut [f32],
-    prefetch: &[(*const f32, usize)],
-) {
+    mp: usize,
+    layout: Tiled,
+    dyp: &'a [f32],
+    dyt: &'a [f32],
+    dx_rows: usize,
+}
+
+/// Where a block's gradients go (raw pointers into the caller's tiled slices).
+#[derive(Clone, Copy)]
+enum Target<'a> {
+    Adam { m: *mut f32, v: *mut f32, lanes: &'a AdamLanes },
+    Store(*mut f32),
+}
+
+/// Rows `kb..kb + rb` of [`backward`]: every tile of the block in turn.
+#[target_feature(enable = "avx2,fma")]
+unsafe fn backward_block(c: &Ctx, kb: usize, rb: usize, w: *mut f32, dx: *mut f32, target: Target) {
+    let Ctx { x, m, mp, layout, dyp, dyt, dx_rows } = *c;
+    let k = layout.k;
+    let tiles = layout.tiles();
+    // The block's rows of x, transposed: xt[i * m + r] = x[r, kb + i].
+    let mut xt = vec![0.0f32; rb * m];
+    for r in 0..m {
+        for i in 0..rb {
+            xt[i * m + r] = x[r * k + kb + i];
+        }
+    }
+    let dx_here = dx_rows.saturating_sub(kb).min(rb);
+    // The block's input gradient, transposed: [rb][mp], summed over the tiles.
+    let mut dxt = vec![0.0f32; dx_here * mp];
     // SAFETY: the caller's contract: every offset is inside its operand, the CPU has AVX2 + FMA.
     unsafe {
-        let (dyp, dy, g) = (dyp.as_ptr(), dy.as_ptr(), g.as_mut_ptr());
-        // The prefetches spread over the block's row groups: one burst would overflow the
-        // core's outstanding misses.
-        let groups = (i1 - i0).div_ceil(4).max(1);
-        let mut i = i0;
-        while i < i1 {
-            let q = (i - i0) / 4;
-            for &(p, len) in prefetch {
-                let (a, b) = (len * q / groups, len * (q + 1) / groups);
-                for off in (a..b).step_by(16) {
-                    std::arch::x86_64::_mm_prefetch::<{ std::arch::x86_64::_MM_HINT_T1 }>(p.add(off).cast());
+        let block = kb * tiles * TW;
+        for p in 0..tiles {
+            let off = block + p * rb * TW;
+            let (dyp, dyt) = (dyp.as_ptr().add(p * m * TW), dyt.as_ptr().add(p * TW * mp));
+            let mut i = 0;
+            while i < rb {
+                let ri = RG.min(rb - i);
+                let at = off + i * TW;
+                // The same rows of the next tile (past the block's last tile: the next block's
+                // first), from memory while this group computes.
+                let next = at + rb * TW;
+                if next + ri * TW <= layout.len() {
+                    let ahead = |p: *mut f32| {
+                        for l in 0..ri {
+                            _mm_prefetch::<_MM_HINT_T0>(p.add(next + l * TW).cast_const().cast());
+                        }
+                    };
+                    ahead(w);
+                    match target {
+                        Target::Adam { m, v, .. } => {
+                            ahead(m);
+                            ahead(v);
+                        }
+                        Target::Store(g) => ahead(g),
+                    }
                 }
+                let wt = w.add(at);
+                if i < dx_here {
+                    let rows = ri.min(dx_here - i);
+                    dx_group(wt, rows, dyt, mp, dxt.as_mut_ptr().add(i * mp));
+                }
+                let xg = xt.as_ptr().add(i * m);
+                match ri {
+                    6 => grad_group::<6>(xg, m, dyp, wt, at, target),
+                    5 => grad_group::<5>(xg, m, dyp, wt, at, target),
+                    4 => grad_group::<4>(xg, m, dyp, wt, at, target),
+                    3 => grad_group::<3>(xg, m, dyp, wt, at, target),
+                    2 => grad_group::<2>(xg, m, dyp, wt, at, target),
+                    _ => grad_group::<1>(xg, m, dyp, wt, at, target),
+                }
+                i += ri;
             }
-            let ri = (i1 - i).min(4);
+        }
+        for i in 0..dx_here {
             for r in 0..m {
-                for a in 0..ri {
-                    xb[r * 4 + a] = x[r * k + i + a];
-                }
-            }
-            let (xp, out) = (xb.as_ptr(), g.add((i - i0) * n));
-            match ri {
-                4 => grad_rows_r::<4>(xp, dyp, dy, m, n, out),
-                3 => grad_rows_r::<3>(xp, dyp, dy, m, n, out),
-                2 => grad_rows_r::<2>(xp, dyp, dy, m, n, out),
-                _ => grad_rows_r::<1>(xp, dyp, dy, m, n, out),
-            }
-            i += ri;
-        }
-    }
-}
-
-/// `RI` rows of `g` (at `g`, row stride `n`) from `xb` `[m, 4]`: the packed tiles of
-/// [`pack_columns`], then the scalar columns.
-#[target_feature(enable = "avx2,fma")]
-#[inline]
-unsafe fn grad_rows_r<const RI: usize>(xb: *const f32, dyp: *const f32, dy: *const f32, m: usize, n: usize, g: *mut f32) {
-    // SAFETY: the caller's contract: every offset is inside its operand, the CPU has AVX2 + FMA.
-    unsafe {
-        let (wide, narrow) = (n / TW, (n % TW) / 8);
-        for t in 0..wide {
-            grad_tile::<RI, 3>(xb, dyp.add(t * m * TW), m, g.add(t * TW), n);
-        }
-        for t in 0..narrow {
-            grad_tile::<RI, 1>(xb, dyp.add(wide * m * TW + t * m * 8), m, g.add(wide * TW + t * 8), n);
-        }
-        for a in 0..RI {
-            for jj in wide * TW + narrow * 8..n {
-                let mut t = 0.0f32;
-                for r in 0..m {
-                    t += *xb.add(r * 4 + a) * *dy.add(r * n + jj);
-                }
-                *g.add(a * n + jj) = t;
+                *dx.add(r * dx_rows + kb + i) = dxt[i * mp + r];
             }
         }
     }
 }
 
-/// `g[a, 0..8C] = Σ_r xb[r, a] tile[r, 0..8C]` for `a < RI` (`tile` `[m, 8C]` contiguous).
+/// `dxt[a, r] += Σ_c w[a, c] dyt[c, r]` for the group's `rows` rows (`w` rows 16 apart, `dxt`
+/// rows `mp` apart): two vectors of batch rows at a time, then the last one alone.
 #[target_feature(enable = "avx2,fma")]
 #[inline]
-unsafe fn grad_tile<const RI: usize, const C: usize>(xb: *const f32, tile: *const f32, m: usize, g: *mut f32, n: usize) {
-    use std::arch::x86_64::*;
+unsafe fn dx_group(w: *const f32, rows: usize, dyt: *const f32, mp: usize, dxt: *mut f32) {
     // SAFETY: the caller's contract: every offset is inside its operand, the CPU has AVX2 + FMA.
     unsafe {
-        let mut acc = [[_mm256_setzero_ps(); C]; RI];
-        for r in 0..m {
-            let dp = tile.add(r * 8 * C);
-            let mut d = [_mm256_setzero_ps(); C];
-            for (c, v) in d.iter_mut().enumerate() {
-                *v = _mm256_loadu_ps(dp.add(8 * c));
+        let mut q = 0;
+        while q < mp {
+            let two = q + 16 <= mp;
+            match (rows, two) {
+                (6, true) => dx_tile::<6, 2>(w, dyt, mp, dxt, q),
+                (6, false) => dx_tile::<6, 1>(w, dyt, mp, dxt, q),
+                (_, true) => (0..rows).for_each(|a| dx_tile::<1, 2>(w.add(a * TW), dyt, mp, dxt.add(a * mp), q)),
+                (_, false) => (0..rows).for_each(|a| dx_tile::<1, 1>(w.add(a * TW), dyt, mp, dxt.add(a * mp), q)),
+            }
+            q += if two { 16 } else { 8 };
+        }
+    }
+}
+
+/// Batch rows `q..q + 8V` of [`dx_group`] for `R` rows.
+#[target_feature(enable = "avx2,fma")]
+#[inline]
+unsafe fn dx_tile<const R: usize, const V: usize>(w: *const f32, dyt: *const f32, mp: usize, dxt: *mut f32, q: usize) {
+    // SAFETY: the caller's contract: every offset is inside its operand, the CPU has AVX2 + FMA.
+    unsafe {
+        let mut acc = [[_mm256_setzero_ps(); V]; R];
+        for (a, row) in acc.iter_mut().enumerate() {
+            for (h, s) in row.iter_mut().enumerate() {
+                *s = _mm256_loadu_ps(dxt.add(a * mp + q + 8 * h));
+            }
+        }
+        for c in 0..TW {
+            let mut t = [_mm256_setzero_ps(); V];
+            for (h, v) in t.iter_mut().enumerate() {
+                *v = _mm256_loadu_ps(dyt.add(c * mp + q + 8 * h));
             }
             for (a, row) in acc.iter_mut().enumerate() {
-                let b = _mm256_broadcast_ss(&*xb.add(r * 4 + a));
-                for (s, v) in row.iter_mut().zip(&d) {
+                let b = _mm256_broadcast_ss(&*w.add(a * TW + c));
+                for (s, v) in row.iter_mut().zip(&t) {
                     *s = _mm256_fmadd_ps(b, *v, *s);
                 }
             }
         }
         for (a, row) in acc.iter().enumerate() {
-            for (c, s) in row.iter().enumerate() {
-                _mm256_storeu_ps(g.add(a * n + 8 * c), *s);
+            for (h, s) in row.iter().enumerate() {
+                _mm256_storeu_ps(dxt.add(a * mp + q + 8 * h), *s);
+            }
+        }
+    }
+}
+
+/// The gradient of `R` rows of one tile, `g[a, 0..16] = Σ_r x[r, a] dy[r, 0..16]` (`xt` rows
+/// `m` apart, `dyp` `[m][16]`), in registers, then handed to `target` at tiled offset `at`
+/// (the group's `R x 16` weights are contiguous there).
+#[target_feature(enable = "avx2,fma")]
+#[inline]
+unsafe fn grad_group<const R: usize>(xt: *const f32, m: usize, dyp: *const f32, w: *mut f32, at: usize, target: Target) {
+    // SAFETY: the caller's contract: every offset is inside its operand, the CPU has AVX2 + FMA.
+    unsafe {
+        let mut acc = [[_mm256_setzero_ps(); 2]; R];
+        for r in 0..m {
+            let d0 = _mm256_loadu_ps(dyp.add(r * TW));
+            let d1 = _mm256_loadu_ps(dyp.add(r * TW + 8));
+            for (a, row) in acc.iter_mut().enumerate() {
+                let b = _mm256_broadcast_ss(&*xt.add(a * m + r));
+                row[0] = _mm256_fmadd_ps(b, d0, row[0]);
+                row[1] = _mm256_fmadd_ps(b, d1, row[1]);
+            }
+        }
+        for (a, row) in acc.iter().enumerate() {
+            for (h, g) in row.iter().enumerate() {
+                let o = a * TW + 8 * h;
+                match target {
+                    Target::Adam { m, v, lanes } => adam_lanes(w.add(o), *g, m.add(at + o), v.add(at + o), lanes),
+                    Target::Store(out) => _mm256_storeu_ps(out.add(at + o), *g),
+                }
             }
         }
     }
@@ -491,8 +523,22 @@ mod tests {
         }
     }
 
-    /// Shapes with every tail: rows not a multiple of 4 or 3, columns not of 8 or 24, more than one k block.
-    const SHAPES: [(usize, usize, usize); 6] = [(1, 1, 1), (5, 3, 9), (7, 300, 37), (32, 520, 1031), (33, 64, 4100), (2, 9, 16)];
+    /// Shapes with every tail: batch rows not a multiple of 6 or 8, columns not of 16, several
+    /// blocks with a short last one, fewer rows than a group.
+    const SHAPES: [(usize, usize, usize); 7] = [(1, 1, 1), (5, 3, 9), (7, 300, 37), (32, 520, 1031), (33, 64, 4100), (2, 9, 16), (13, 130, 24)];
+
+    #[test]
+    fn tiling_round_trips_and_pads_with_zeros() {
+        for &(_, k, n) in &SHAPES {
+            let layout = Tiled { k, n };
+            let w = data(k * n, 9);
+            let t = layout.tile(&w);
+            assert_eq!(t.len(), layout.len());
+            assert_eq!(layout.untile(&t), w);
+            let nonzero = t.iter().filter(|v| **v != 0.0).count();
+            assert_eq!(nonzero, w.iter().filter(|v| **v != 0.0).count(), "[{k}, {n}]: the padding is zero");
+        }
+    }
 
     #[test]
     fn forward_matches_the_definition() {
@@ -500,9 +546,10 @@ mod tests {
             return;
         }
         for &(m, k, n) in &SHAPES {
+            let layout = Tiled { k, n };
             let (x, w, b) = (data(m * k, 1), data(k * n, 2), data(n, 3));
             let mut y = vec![f32::NAN; m * n];
-            forward(&x, m, &w, k, n, &b, &mut y);
+            forward(&x, m, &layout.tile(&w), layout, &b, &mut y);
             let want: Vec<f32> = (0..m * n).map(|e| b[e % n] + (0..k).map(|kk| x[e / n * k + kk] * w[kk * n + e % n]).sum::<f32>()).collect();
             close(&y, &want, &format!("forward {m}x{k}x{n}"));
         }
@@ -514,21 +561,47 @@ mod tests {
             return;
         }
         for &(m, k, n) in &SHAPES {
+            let layout = Tiled { k, n };
             let (x, dy, w0) = (data(m * k, 4), data(m * n, 5), data(k * n, 6));
             let dx_rows = k - k / 3;
-            let mut w = w0.clone();
-            let mut dxt = vec![f32::NAN; dx_rows * m];
-            let mut grad = vec![f32::NAN; k * n];
-            // The update scrambles the weight: dX must come from the weight before it.
-            backward(&x, &dy, m, k, n, &mut w, [&mut grad], &mut dxt, dx_rows, |w, g, [out]| {
-                out.copy_from_slice(g);
-                w.iter_mut().for_each(|v| *v = 1e9);
-            });
-            assert!(w.iter().all(|&v| v == 1e9), "every row updated once");
+            let mut w = layout.tile(&w0);
+            let mut dx = vec![f32::NAN; m * dx_rows];
+            let mut grad = vec![f32::NAN; layout.len()];
+            backward(&x, &dy, m, &mut w, layout, &mut dx, dx_rows, Update::Store(&mut grad));
+            assert_eq!(layout.untile(&w), w0, "a stored gradient leaves the weight alone");
+            let grad = layout.untile(&grad);
             let want_g: Vec<f32> = (0..k * n).map(|e| (0..m).map(|r| x[r * k + e / n] * dy[r * n + e % n]).sum()).collect();
             close(&grad, &want_g, &format!("dW {m}x{k}x{n}"));
-            let want_dx: Vec<f32> = (0..dx_rows * m).map(|e| (0..n).map(|j| w0[e / m * n + j] * dy[e % m * n + j]).sum()).collect();
-            close(&dxt, &want_dx, &format!("dX {m}x{k}x{n}"));
+            let want_dx: Vec<f32> = (0..m * dx_rows).map(|e| (0..n).map(|j| w0[e % dx_rows * n + j] * dy[e / dx_rows * n + j]).sum()).collect();
+            close(&dx, &want_dx, &format!("dX {m}x{k}x{n}"));
+        }
+    }
+
+    #[test]
+    fn backward_with_adam_is_adam_of_the_gradient() {
+        if !available() {
+            return;
+        }
+        let consts = crate::train::adam::adam_consts(1e-3, 3);
+        for &(m, k, n) in &SHAPES {
+            let layout = Tiled { k, n };
+            let (x, dy, w0) = (data(m * k, 7), data(m * n, 8), data(k * n, 10));
+            let (m0, v0) = (data(k * n, 11), data(k * n, 12).iter().map(|v| v * v).collect::<Vec<_>>());
+            // The reference: the stored gradient, then adam_apply row-major.
+            let mut g = vec![0.0f32; layout.len()];
+            let mut dx = vec![0.0f32; 0];
+            backward(&x, &dy, m, &mut layout.tile(&w0), layout, &mut dx, 0, Update::Store(&mut g));
+            let g = layout.untile(&g);
+            let (mut w_ref, mut m_ref, mut v_ref) = (w0.clone(), m0.clone(), v0.clone());
+            super::super::adam::adam_apply(&mut w_ref, &g, &mut m_ref, &mut v_ref, consts);
+            let (mut w, mut mm, mut vv) = (layout.tile(&w0), layout.tile(&m0), layout.tile(&v0));
+            backward(&x, &dy, m, &mut w, layout, &mut dx, 0, Update::Adam { m: &mut mm, v: &mut vv, consts });
+            // The same gradient (same sums) and the same element-wise arithmetic: the same bits.
+            assert_eq!(layout.untile(&w), w_ref, "weights {m}x{k}x{n}");
+            assert_eq!(layout.untile(&mm), m_ref, "first moments {m}x{k}x{n}");
+            assert_eq!(layout.untile(&vv), v_ref, "second moments {m}x{k}x{n}");
+            let used: std::collections::HashSet<usize> = (0..k * n).map(|e| layout.offset(e / n, e % n)).collect();
+            assert!((0..w.len()).all(|o| used.contains(&o) || w[o] == 0.0), "{m}x{k}x{n}: the padding stays zero");
         }
     }
 }
