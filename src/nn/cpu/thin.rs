@@ -302,12 +302,21 @@ pub fn backward(x: &[f32], dy: &[f32], m: usize, w: &mut [f32], layout: Tiled, d
     // for dX (the batch rows of one column as vectors); zero in the padding.
     let mut dyp = vec![0.0f32; tiles * m * TW];
     let mut dyt = vec![0.0f32; tiles * TW * mp];
-    for r in 0..m {
-        for j in 0..n {
-            let (p, c) = (j / TW, j % TW);
-            dyp[(p * m + r) * TW + c] = dy[r * n + j];
-            dyt[(p * TW + c) * mp + r] = dy[r * n + j];
+    // Tile by tile: each tile's two copies (2 KiB each at 32 rows) are written while in L1.
+    let pack = |(p, (tp, tt)): (usize, (&mut [f32], &mut [f32]))| {
+        let (j0, cols) = (p * TW, TW.min(n - p * TW));
+        for r in 0..m {
+            let src = &dy[r * n + j0..r * n + j0 + cols];
+            tp[r * TW..r * TW + cols].copy_from_slice(src);
+            for (c, v) in src.iter().enumerate() {
+                tt[c * mp + r] = *v;
+            }
         }
+    };
+    if parallel(m, k, n) {
+        dyp.par_chunks_mut(m * TW).zip(dyt.par_chunks_mut(TW * mp)).enumerate().for_each(pack);
+    } else {
+        dyp.chunks_mut(m * TW).zip(dyt.chunks_mut(TW * mp)).enumerate().for_each(pack);
     }
     let ctx = Ctx { x, m, mp, layout, dyp: &dyp, dyt: &dyt, dx_rows };
     let (wp, dp) = (Shared(w.as_mut_ptr()), Shared(dx.as_mut_ptr()));
