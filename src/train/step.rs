@@ -448,9 +448,14 @@ fn dims(params: &Params) -> Dims {
 /// With AVX2 + FMA this tiles the parameters, steps and writes them back: for many steps in a
 /// row, keep a [`HostStep`] instead (the trainer does).
 pub fn train_step(params: &mut Params, adam: &mut Adam, boxes: &[f32], scores: &[f32], labels: &[[u8; 3]]) -> Result<(f32, Vec<[u8; 3]>)> {
+    train_step_via(params, adam, boxes, scores, labels, thin::available())
+}
+
+/// [`train_step`] tiled (`tiled`, through a [`HostStep`]) or row-major with the `gemm` crate.
+fn train_step_via(params: &mut Params, adam: &mut Adam, boxes: &[f32], scores: &[f32], labels: &[[u8; 3]], tiled: bool) -> Result<(f32, Vec<[u8; 3]>)> {
     check_batch(dims(params), boxes, scores, labels)?;
     check_moments(params, adam)?;
-    if thin::available() {
+    if tiled {
         let mut host = HostStep::new(params, adam)?;
         let out = host.step(adam, boxes, scores, labels)?;
         host.write_back(params, adam)?;
@@ -605,7 +610,7 @@ mod tests {
     #[test]
     fn training_steps_match_burn_autodiff() {
         let d = device();
-        for (k, (config, b)) in configs().into_iter().enumerate() {
+        for ((k, (config, b)), tiled) in configs().into_iter().enumerate().flat_map(|c| [(c.clone(), thin::available()), (c, false)]) {
             let mut fast = Params::init(config, 5, &d).unwrap();
             let mut reference = fast.clone();
             // The reference's lr. Adam divides by sqrt(v̂) + eps (1e-8): where a gradient is
@@ -621,7 +626,7 @@ mod tests {
             for step in 0..6u64 {
                 let c = case(config, b, 10 + step);
                 let (boxes, s) = inputs(&c);
-                let (lf, pf) = train_step(&mut fast, &mut adam_f, &boxes, &s, &c.labels).unwrap();
+                let (lf, pf) = train_step_via(&mut fast, &mut adam_f, &boxes, &s, &c.labels, tiled).unwrap();
                 let (lb, pb) = train_step_burn(&mut reference, &mut adam_r, to_device(boxes, [b, 8], &d), to_device(s, [b, t2], &d), &c.labels).unwrap();
                 assert!(((lf - lb) / lb).abs() <= 1e-5, "config {k} step {step}: loss {lf} vs {lb}");
                 assert_eq!(pf, pb, "config {k} step {step}: predictions");
@@ -646,7 +651,38 @@ mod tests {
                     }
                 }
             }
-            eprintln!("config {k}: Adam's moments within {worst_m:.2e} (relative), weights within {worst:.2e} ({exceptions} beyond 0.2 lr, each with sqrt(v̂) near eps)");
+            eprintln!("config {k} (tiled: {tiled}): Adam's moments within {worst_m:.2e} (relative), weights within {worst:.2e} ({exceptions} beyond 0.2 lr, each with sqrt(v̂) near eps)");
+        }
+    }
+
+    #[test]
+    fn a_held_state_steps_as_the_round_trips_do() {
+        if !thin::available() {
+            return;
+        }
+        let d = device();
+        let (config, b) = configs()[1];
+        let mut once = Params::init(config, 7, &d).unwrap();
+        let mut held = once.clone();
+        let (mut adam_once, mut adam_held) = (Adam::new(&once, 1e-3), Adam::new(&held, 1e-3));
+        let mut state = HostStep::new(&held, &adam_held).unwrap();
+        for step in 0..4u64 {
+            let c = case(config, b, 20 + step);
+            let (boxes, s) = inputs(&c);
+            let a = train_step(&mut once, &mut adam_once, &boxes, &s, &c.labels).unwrap();
+            let h = state.step(&mut adam_held, &boxes, &s, &c.labels).unwrap();
+            assert_eq!(a, h, "step {step}: loss and predictions");
+            if step == 1 {
+                // A write-back in the middle (as at a validation) changes nothing that follows.
+                state.write_back(&mut held, &mut adam_held).unwrap();
+            }
+        }
+        state.write_back(&mut held, &mut adam_held).unwrap();
+        assert_eq!(adam_once.step, adam_held.step);
+        for (i, (x, y)) in once.tensors.iter().zip(&held.tensors).enumerate() {
+            assert_eq!(host(x.clone()), host(y.clone()), "parameter {i}");
+            assert_eq!(adam_once.m[i], adam_held.m[i], "first moment {i}");
+            assert_eq!(adam_once.v[i], adam_held.v[i], "second moment {i}");
         }
     }
 
