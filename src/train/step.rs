@@ -610,7 +610,7 @@ mod tests {
     #[test]
     fn training_steps_match_burn_autodiff() {
         let d = device();
-        for ((k, (config, b)), tiled) in configs().into_iter().enumerate().flat_map(|c| [(c.clone(), thin::available()), (c, false)]) {
+        for ((k, (config, b)), tiled) in configs().into_iter().enumerate().flat_map(|c| [(c, thin::available()), (c, false)]) {
             let mut fast = Params::init(config, 5, &d).unwrap();
             let mut reference = fast.clone();
             // The reference's lr. Adam divides by sqrt(v̂) + eps (1e-8): where a gradient is
