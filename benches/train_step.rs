@@ -9,7 +9,8 @@
 //! - `from_tokens`: from pooled tokens (the embedding side computed once per dataset
 //!   step), the score matrices inside the step;
 //! - `from_scores`: what `lastmeter train` runs per step on flex (the score matrices are
-//!   computed once per sample before the first epoch: they depend on no weight);
+//!   computed once per sample before the first epoch: they depend on no weight); `_late`, the
+//!   same past Adam's step 16,600, where its bias correction no longer divides;
 //! - `from_embeddings_burn`: `from_embeddings` with burn's ops and autodiff
 //!   (the path of every other device, and the CPU's before the hand-written
 //!   step of `src/train/step.rs`), for the speed-up in the same run.
@@ -72,6 +73,11 @@ fn bench(c: &mut Criterion) {
     // sample before the first epoch.
     let scores = model::scores(tc.clone(), tg.clone());
     g.bench_function("released_b32_from_scores", |b| b.iter(|| step(&mut params, &mut adam, scores.clone())));
+    // The same late in a run: from Adam's step ~16,600 on its bias correction `sqrt(1 -
+    // beta2^t)` is 1.0 in f32, and the update skips that division (the same bits).
+    let mut late = adam.clone();
+    late.step = late.step.max(20_000);
+    g.bench_function("released_b32_from_scores_late", |b| b.iter(|| step(&mut params, &mut late, scores.clone())));
     g.bench_function("released_b32_from_embeddings_burn", |b| {
         b.iter(|| {
             let scores = model::scores_burn(model::tokens_burn(cur.clone(), p), model::tokens_burn(goal.clone(), p));
