@@ -137,6 +137,15 @@ fn column_sums(dy: &[f32], b: usize, d_out: usize) -> Vec<f32> {
     db
 }
 
+/// What happens to a layer's gradients once they are computed (either way of holding the layers).
+enum Sink<'a> {
+    /// Adam's update of the parameter in place, with these constants.
+    Adam([f32; 6]),
+    /// Collected (tests), row-major: one vector per parameter tensor, last layer first, bias
+    /// before weight.
+    Collect(&'a mut Vec<Vec<f32>>),
+}
+
 /// One layer held by [`HostStep`]: the weight and its moments tiled, the bias and its moments.
 #[derive(Debug, Clone)]
 struct TiledLayer {
@@ -162,18 +171,10 @@ pub struct HostStep {
     layers: Vec<TiledLayer>,
 }
 
-/// What the tiled backward does with a layer's gradients.
-enum TiledSink<'a> {
-    /// Adam's update with these constants.
-    Adam([f32; 6]),
-    /// Collected (tests), row-major, one vector per parameter tensor, last layer first.
-    Collect(&'a mut Vec<Vec<f32>>),
-}
-
 /// [`HostStep`]'s layers with what their gradients are for.
 struct TiledLayers<'a> {
     layers: &'a mut [TiledLayer],
-    sink: TiledSink<'a>,
+    sink: Sink<'a>,
 }
 
 impl Layers for TiledLayers<'_> {
@@ -187,11 +188,11 @@ impl Layers for TiledLayers<'_> {
         let mut dx = vec![0.0f32; b * dx_rows];
         let db = column_sums(dy, b, l.layout.n);
         match &mut self.sink {
-            TiledSink::Adam(consts) => {
+            Sink::Adam(consts) => {
                 thin::backward(x, dy, b, &mut l.w, l.layout, &mut dx, dx_rows, Update::Adam { m: &mut l.wm, v: &mut l.wv, consts: *consts });
                 adam_apply(&mut l.b, &db, &mut l.bm, &mut l.bv, *consts);
             }
-            TiledSink::Collect(out) => {
+            Sink::Collect(out) => {
                 let mut g = vec![0.0f32; l.layout.len()];
                 thin::backward(x, dy, b, &mut l.w, l.layout, &mut dx, dx_rows, Update::Store(&mut g));
                 out.push(db);
@@ -242,7 +243,7 @@ impl HostStep {
     pub fn step(&mut self, adam: &mut Adam, boxes: &[f32], scores: &[f32], labels: &[[u8; 3]]) -> Result<(f32, Vec<[u8; 3]>)> {
         check_batch(self.dims, boxes, scores, labels)?;
         adam.step += 1;
-        let sink = TiledSink::Adam(adam_consts(adam.lr, adam.step));
+        let sink = Sink::Adam(adam_consts(adam.lr, adam.step));
         let (loss, logits) = run_step(&mut TiledLayers { layers: &mut self.layers, sink }, boxes, scores, labels, self.dims);
         Ok((loss, super::model::predictions(&logits)))
     }
@@ -252,7 +253,7 @@ impl HostStep {
     fn gradients(&mut self, boxes: &[f32], scores: &[f32], labels: &[[u8; 3]]) -> Result<(f32, Vec<f32>, Vec<Vec<f32>>)> {
         check_batch(self.dims, boxes, scores, labels)?;
         let mut grads = Vec::new();
-        let (loss, logits) = run_step(&mut TiledLayers { layers: &mut self.layers, sink: TiledSink::Collect(&mut grads) }, boxes, scores, labels, self.dims);
+        let (loss, logits) = run_step(&mut TiledLayers { layers: &mut self.layers, sink: Sink::Collect(&mut grads) }, boxes, scores, labels, self.dims);
         // Collected last layer first, bias before weight: reversed, parameter order.
         grads.reverse();
         Ok((loss, logits, grads))
@@ -282,13 +283,6 @@ impl HostStep {
     }
 }
 
-/// What happens to a layer's gradient once it is computed (the row-major path).
-enum Sink<'a> {
-    /// Adam's update of the parameter in place (moments `m`, `v` of the same layout).
-    Adam { consts: [f32; 6] },
-    /// Collected (tests): one vector per parameter tensor, last layer first, bias before weight.
-    Collect(&'a mut Vec<Vec<f32>>),
-}
 
 /// Rows of `dW` computed (and updated) per task: about 64 K floats (256 KiB:
 /// the block is still in L2 when Adam reads it).
@@ -334,7 +328,7 @@ impl Layers for RowMajor<'_, '_> {
         let xt = |r0: usize| Mat { data: &x[r0..], rs: 1, cs: d_in };
         let dy = Mat::rows(dy, d_out);
         match (&mut self.sink, self.adam.as_deref_mut()) {
-            (Sink::Adam { consts }, Some(adam)) => {
+            (Sink::Adam(consts), Some(adam)) => {
                 let consts = *consts;
                 let (m0, m1) = adam.m.split_at_mut(2 * k + 1);
                 let (v0, v1) = adam.v.split_at_mut(2 * k + 1);
@@ -358,7 +352,7 @@ impl Layers for RowMajor<'_, '_> {
                 out.push(db);
                 out.push(g);
             }
-            (Sink::Adam { .. }, None) => unreachable!("an Adam sink comes with Adam's moments"),
+            (Sink::Adam(_), None) => unreachable!("an Adam sink comes with Adam's moments"),
         }
         dx
     }
@@ -464,7 +458,7 @@ fn train_step_via(params: &mut Params, adam: &mut Adam, boxes: &[f32], scores: &
     let d = dims(params);
     let mut tensors = take_params(params)?;
     adam.step += 1;
-    let sink = Sink::Adam { consts: adam_consts(adam.lr, adam.step) };
+    let sink = Sink::Adam(adam_consts(adam.lr, adam.step));
     let (loss, logits) = {
         let mut w: Vec<&mut [f32]> = tensors.iter_mut().map(slice_mut).collect();
         run_step(&mut RowMajor { w: &mut w, dims: d, adam: Some(adam), sink }, boxes, scores, labels, d)

@@ -88,11 +88,7 @@ impl Tiled {
     pub fn tile(&self, w: &[f32]) -> Vec<f32> {
         assert_eq!(w.len(), self.k * self.n, "Tiled::tile: {} values for [{}, {}]", w.len(), self.k, self.n);
         let mut out = vec![0.0f32; self.len()];
-        for i in 0..self.k {
-            for (j, v) in w[i * self.n..(i + 1) * self.n].iter().enumerate() {
-                out[self.offset(i, j)] = *v;
-            }
-        }
+        self.runs(|row_major, tiled, len| out[tiled..tiled + len].copy_from_slice(&w[row_major..row_major + len]));
         out
     }
 
@@ -102,11 +98,19 @@ impl Tiled {
     /// When `t` is not [`Tiled::len`] long.
     pub fn untile(&self, t: &[f32]) -> Vec<f32> {
         assert_eq!(t.len(), self.len(), "Tiled::untile: {} values for [{}, {}] tiled", t.len(), self.k, self.n);
-        let mut out = Vec::with_capacity(self.k * self.n);
-        for i in 0..self.k {
-            out.extend((0..self.n).map(|j| t[self.offset(i, j)]));
-        }
+        let mut out = vec![0.0f32; self.k * self.n];
+        self.runs(|row_major, tiled, len| out[row_major..row_major + len].copy_from_slice(&t[tiled..tiled + len]));
         out
+    }
+
+    /// `f(row-major offset, tiled offset, length)` for every run of one row's columns within
+    /// one tile (16 columns, fewer in the last tile): the pieces both layouts hold contiguous.
+    fn runs(&self, mut f: impl FnMut(usize, usize, usize)) {
+        for i in 0..self.k {
+            for j in (0..self.n).step_by(TW) {
+                f(i * self.n + j, self.offset(i, j), TW.min(self.n - j));
+            }
+        }
     }
 
     /// The blocks of rows: `(first row, rows)`.
@@ -286,11 +290,11 @@ pub enum Update<'a> {
 pub fn backward(x: &[f32], dy: &[f32], m: usize, w: &mut [f32], layout: Tiled, dx: &mut [f32], dx_rows: usize, update: Update) {
     let Tiled { k, n } = layout;
     assert!(x.len() >= m * k && dy.len() >= m * n && w.len() == layout.len() && dx_rows <= k && dx.len() >= m * dx_rows, "thin::backward: operands do not match [{m}, {k}] x [{k}, {n}]");
-    let (aux, consts) = match update {
-        Update::Adam { m: first, v: second, consts } => ([Some(first), Some(second)], Some(consts)),
-        Update::Store(g) => ([Some(g), None], None),
+    let lens = match &update {
+        Update::Adam { m: first, v: second, .. } => vec![first.len(), second.len()],
+        Update::Store(g) => vec![g.len()],
     };
-    assert!(aux.iter().flatten().all(|a| a.len() == w.len()), "thin::backward: an update slice is not as long as the weight");
+    assert!(lens.iter().all(|&l| l == w.len()), "thin::backward: an update slice is not as long as the weight");
     assert!(available(), "thin::backward needs AVX2 + FMA");
     if k == 0 || n == 0 || m == 0 {
         return;
@@ -320,26 +324,21 @@ pub fn backward(x: &[f32], dy: &[f32], m: usize, w: &mut [f32], layout: Tiled, d
     }
     let ctx = Ctx { x, m, mp, layout, dyp: &dyp, dyt: &dyt, dx_rows };
     let (wp, dp) = (Shared(w.as_mut_ptr()), Shared(dx.as_mut_ptr()));
-    let [a0, a1] = aux.map(|a| a.map(|a| Shared(a.as_mut_ptr())));
-    let lanes = consts.map(|c| {
-        // SAFETY: AVX2 checked above.
-        unsafe { AdamLanes::new(c) }
-    });
-    let blocks: Vec<(usize, usize)> = layout.blocks().collect();
-    let run = |&(kb, rb): &(usize, usize)| {
-        // SAFETY: block (kb, rb) owns rows kb..kb + rb of w and of each update slice (all
-        // layout.len() long, checked above: the block's tiles are one contiguous range) and
-        // columns kb..min(kb + rb, dx_rows) of dx; no other block touches them. AVX2 + FMA was
-        // checked above; x and dy are read within their checked lengths.
-        unsafe {
-            let target = match (&lanes, a0, a1) {
-                (Some(l), Some(m), Some(v)) => Target::Adam { m: m.0, v: v.0, lanes: l },
-                (_, Some(g), _) => Target::Store(g.0),
-                _ => unreachable!("an update always has its slices"),
-            };
-            backward_block(&ctx, kb, rb, { wp }.0, { dp }.0, target)
+    let lanes;
+    let target = match update {
+        Update::Adam { m: first, v: second, consts } => {
+            // SAFETY: AVX2 checked above.
+            lanes = unsafe { AdamLanes::new(consts) };
+            Target::Adam { first: first.as_mut_ptr(), second: second.as_mut_ptr(), lanes: &lanes }
         }
+        Update::Store(g) => Target::Store(g.as_mut_ptr()),
     };
+    let blocks: Vec<(usize, usize)> = layout.blocks().collect();
+    // SAFETY: block (kb, rb) owns rows kb..kb + rb of w and of each update slice (all
+    // layout.len() long, checked above: the block's tiles are one contiguous range) and columns
+    // kb..min(kb + rb, dx_rows) of dx; no other block touches them. AVX2 + FMA was checked
+    // above; x and dy are read within their checked lengths.
+    let run = |&(kb, rb): &(usize, usize)| unsafe { backward_block(&ctx, kb, rb, { wp }.0, { dp }.0, target) };
     if parallel(m, k, n) {
         blocks.par_iter().for_each(run);
     } else {
@@ -358,12 +357,17 @@ struct Ctx<'a> {
     dx_rows: usize,
 }
 
-/// Where a block's gradients go (raw pointers into the caller's tiled slices).
+/// Where a block's gradients go (raw pointers into the caller's tiled slices): Adam with the
+/// first and second moments, or a copy.
 #[derive(Clone, Copy)]
 enum Target<'a> {
-    Adam { m: *mut f32, v: *mut f32, lanes: &'a AdamLanes },
+    Adam { first: *mut f32, second: *mut f32, lanes: &'a AdamLanes },
     Store(*mut f32),
 }
+// SAFETY: the pointers reach only the disjoint blocks of rows that one call hands its tasks.
+unsafe impl Send for Target<'_> {}
+// SAFETY: as above.
+unsafe impl Sync for Target<'_> {}
 
 /// Rows `kb..kb + rb` of [`backward`]: every tile of the block in turn.
 #[target_feature(enable = "avx2,fma")]
@@ -402,9 +406,9 @@ unsafe fn backward_block(c: &Ctx, kb: usize, rb: usize, w: *mut f32, dx: *mut f3
                     };
                     ahead(w);
                     match target {
-                        Target::Adam { m, v, .. } => {
-                            ahead(m);
-                            ahead(v);
+                        Target::Adam { first, second, .. } => {
+                            ahead(first);
+                            ahead(second);
                         }
                         Target::Store(g) => ahead(g),
                     }
@@ -509,7 +513,7 @@ unsafe fn grad_group<const R: usize>(xt: *const f32, m: usize, dyp: *const f32, 
             for (h, g) in row.iter().enumerate() {
                 let o = a * TW + 8 * h;
                 match target {
-                    Target::Adam { m, v, lanes } => adam_lanes(w.add(o), *g, m.add(at + o), v.add(at + o), lanes),
+                    Target::Adam { first, second, lanes } => adam_lanes(w.add(o), *g, first.add(at + o), second.add(at + o), lanes),
                     Target::Store(out) => _mm256_storeu_ps(out.add(at + o), *g),
                 }
             }
