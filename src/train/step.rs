@@ -76,15 +76,14 @@ fn run_step(layers: &mut impl Layers, boxes: &[f32], scores: &[f32], labels: &[[
         let next = if k == 1 {
             // h₀ = [silu(box features) | scores]
             let mut h = vec![0.0f32; b * 2 * t2];
-            for r in 0..b {
-                let row = &mut h[r * 2 * t2..(r + 1) * 2 * t2];
-                silu(&z[r * t2..(r + 1) * t2], &mut row[..t2]);
-                row[t2..].copy_from_slice(&scores[r * t2..(r + 1) * t2]);
-            }
+            h.par_chunks_mut(2 * t2).zip(z.par_chunks(t2)).zip(scores.par_chunks(t2)).for_each(|((row, z), s)| {
+                silu(z, &mut row[..t2]);
+                row[t2..].copy_from_slice(s);
+            });
             h
         } else {
             let mut a = vec![0.0f32; z.len()];
-            silu(&z, &mut a);
+            a.par_chunks_mut(ELEMENTWISE).zip(z.par_chunks(ELEMENTWISE)).for_each(|(a, z)| silu(z, a));
             a
         };
         zs.push(z);
@@ -119,12 +118,16 @@ fn run_step(layers: &mut impl Layers, boxes: &[f32], scores: &[f32], labels: &[[
         };
         let mut dx = layers.backward(k, &xs[k], &g, b, dx_rows);
         if k > 0 {
-            silu_backward(&zs[k - 1], &mut dx);
+            dx.par_chunks_mut(ELEMENTWISE).zip(zs[k - 1].par_chunks(ELEMENTWISE)).for_each(|(dx, z)| silu_backward(z, dx));
             g = dx;
         }
     }
     (loss, logits)
 }
+
+/// Elements per task of the step's element-wise work (SiLU and its derivative, on `[b, 1024]`
+/// to `[b, 4096]`): enough to be worth a task, few enough that both threads get some.
+const ELEMENTWISE: usize = 8192;
 
 /// The bias gradient `Σ_b dY` of `dy` `[b, d_out]`.
 fn column_sums(dy: &[f32], b: usize, d_out: usize) -> Vec<f32> {

@@ -28,6 +28,7 @@ use rayon::prelude::*;
 use std::arch::x86_64::*;
 
 use super::adam::{AdamLanes, adam_lanes};
+use super::isa::denormals_flushed;
 
 /// Whether this CPU runs these kernels (AVX2 + FMA).
 pub fn available() -> bool {
@@ -152,7 +153,7 @@ pub fn forward(x: &[f32], m: usize, w: &[f32], layout: Tiled, bias: &[f32], y: &
         let (p0, p1) = (t * per, ((t + 1) * per).min(tiles));
         // SAFETY: AVX2 + FMA checked above; task t writes only columns 16 p0..min(16 p1, n) of
         // y (m x n, checked above) and reads x, w and bias within their checked lengths.
-        unsafe { forward_tiles(x, m, w, layout, bias, { yp }.0, p0, p1) }
+        denormals_flushed(|| unsafe { forward_tiles(x, m, w, layout, bias, { yp }.0, p0, p1) })
     });
 }
 
@@ -338,7 +339,7 @@ pub fn backward(x: &[f32], dy: &[f32], m: usize, w: &mut [f32], layout: Tiled, d
     // layout.len() long, checked above: the block's tiles are one contiguous range) and columns
     // kb..min(kb + rb, dx_rows) of dx; no other block touches them. AVX2 + FMA was checked
     // above; x and dy are read within their checked lengths.
-    let run = |&(kb, rb): &(usize, usize)| unsafe { backward_block(&ctx, kb, rb, { wp }.0, { dp }.0, target) };
+    let run = |&(kb, rb): &(usize, usize)| denormals_flushed(|| unsafe { backward_block(&ctx, kb, rb, { wp }.0, { dp }.0, target) });
     if parallel(m, k, n) {
         blocks.par_iter().for_each(run);
     } else {
