@@ -43,7 +43,8 @@ const FTZ_DAZ: u32 = 0x8040;
 /// often below `f32::MIN_POSITIVE` (2⁻¹²⁶ ≈ 1.2e-38), and an x86 core takes a slow path for
 /// every operation that reads or produces such a value. What flushing changes is bounded: a
 /// sum loses terms below 1.2e-38, and an Adam update built from a gradient or moment that small
-/// is below `lr · 1e-38 / eps` (docs/TRAINING.md, "Denormals"). Off x86-64, `f` runs as it is.
+/// is below ~1e-33 (`lr · 1.2e-38 / eps` times the bias correction; docs/TRAINING.md,
+/// "Training speed and memory"). Off x86-64, `f` runs as it is.
 #[cfg(target_arch = "x86_64")]
 pub fn denormals_flushed<R>(f: impl FnOnce() -> R) -> R {
     /// Puts the saved mode back on drop.

@@ -24,7 +24,7 @@
 //! Every task runs with denormals flushed to zero ([`super::isa::denormals_flushed`]): the
 //! gradients of saturated SiLU units fall below `f32::MIN_POSITIVE` by the thousand in a
 //! batch, and each product or Adam update that reads or makes such a value takes the core's
-//! slow path (on a 2-core Zen 3, real training batches: a step ~20 % slower unflushed).
+//! slow path (on a 2-core Zen 3, real training batches: a step 1.2-1.4x as long unflushed).
 //!
 //! Every routine is AVX2 + FMA; [`available`] says whether it may run (elsewhere the caller
 //! keeps the `gemm` crate path, row-major).
