@@ -286,7 +286,6 @@ impl HostStep {
     }
 }
 
-
 /// Rows of `dW` computed (and updated) per task: about 64 K floats (256 KiB:
 /// the block is still in L2 when Adam reads it).
 fn block_rows(d_out: usize) -> usize {

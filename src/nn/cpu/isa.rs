@@ -40,13 +40,18 @@ const FTZ_DAZ: u32 = 0x8040;
 /// DAZ), then restores the thread's mode (also when `f` unwinds).
 ///
 /// For training's tiled kernels (`super::thin`): the gradients of saturated SiLU units are
-/// often below `f32::MIN_POSITIVE` (2⁻¹²⁶ ≈ 1.2e-38), and an x86 core takes a slow path for
-/// every operation that reads or produces such a value. What flushing changes is bounded: a
+/// often below `f32::MIN_POSITIVE` (2⁻¹²⁶ ≈ 1.2e-38), and the operations whose results
+/// underflow there take the core's slow path (on a Zen 3, zeroing the values already denormal
+/// gained nothing; the mode did). What flushing changes is bounded: a
 /// sum loses terms below 1.2e-38, and an Adam update built from a gradient or moment that small
 /// is below ~1e-33 (`lr · 1.2e-38 / eps` times the bias correction; docs/TRAINING.md,
-/// "Training speed and memory"). Off x86-64, `f` runs as it is.
+/// "Training speed and memory"). Off x86-64, and on x86-64 CPUs without AVX2 (the oldest may
+/// lack DAZ, and writing a bit a CPU lacks faults), `f` runs as it is.
 #[cfg(target_arch = "x86_64")]
 pub fn denormals_flushed<R>(f: impl FnOnce() -> R) -> R {
+    if !avx2() {
+        return f();
+    }
     /// Puts the saved mode back on drop.
     struct Restore(u32);
     impl Drop for Restore {
@@ -56,7 +61,7 @@ pub fn denormals_flushed<R>(f: impl FnOnce() -> R) -> R {
         }
     }
     let saved = read_mxcsr();
-    // SAFETY: only the FTZ and DAZ bits change (every x86-64 CPU has both); rounding and
+    // SAFETY: only the FTZ and DAZ bits change (every CPU with AVX2 has both); rounding and
     // exception masks stay as they were. The mode is this thread's and lasts until `Restore`
     // drops, at the end of `f`. The compiler assumes the default mode for the float code it
     // folds or moves; in the kernels run under this (arithmetic on run-time data) the only
@@ -103,6 +108,10 @@ mod tests {
     #[test]
     fn denormals_flush_inside_only() {
         assert!(half_of_the_smallest_normal().is_subnormal());
+        if !super::avx2() {
+            assert!(super::denormals_flushed(half_of_the_smallest_normal).is_subnormal(), "without AVX2 nothing is flushed");
+            return;
+        }
         assert_eq!(super::denormals_flushed(half_of_the_smallest_normal), 0.0);
         let denormal = black_box(f32::from_bits(1));
         assert_eq!(super::denormals_flushed(|| black_box(denormal) * black_box(4.0f32)), 0.0, "a denormal operand reads as zero");

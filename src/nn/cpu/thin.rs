@@ -23,8 +23,8 @@
 //!
 //! Every task runs with denormals flushed to zero ([`super::isa::denormals_flushed`]): the
 //! gradients of saturated SiLU units fall below `f32::MIN_POSITIVE` by the thousand in a
-//! batch, and each product or Adam update that reads or makes such a value takes the core's
-//! slow path (on a 2-core Zen 3, real training batches: a step 1.2-1.4x as long unflushed).
+//! batch, and the products and Adam updates whose results underflow take the core's slow
+//! path (on a 2-core Zen 3, real training batches: a step 1.2-1.4x as long unflushed).
 //!
 //! Every routine is AVX2 + FMA; [`available`] says whether it may run (elsewhere the caller
 //! keeps the `gemm` crate path, row-major).
@@ -296,11 +296,11 @@ pub enum Update<'a> {
 pub fn backward(x: &[f32], dy: &[f32], m: usize, w: &mut [f32], layout: Tiled, dx: &mut [f32], dx_rows: usize, update: Update) {
     let Tiled { k, n } = layout;
     assert!(x.len() >= m * k && dy.len() >= m * n && w.len() == layout.len() && dx_rows <= k && dx.len() >= m * dx_rows, "thin::backward: operands do not match [{m}, {k}] x [{k}, {n}]");
-    let lens = match &update {
-        Update::Adam { m: first, v: second, .. } => vec![first.len(), second.len()],
-        Update::Store(g) => vec![g.len()],
+    let fits = match &update {
+        Update::Adam { m: first, v: second, .. } => first.len() == w.len() && second.len() == w.len(),
+        Update::Store(g) => g.len() == w.len(),
     };
-    assert!(lens.iter().all(|&l| l == w.len()), "thin::backward: an update slice is not as long as the weight");
+    assert!(fits, "thin::backward: an update slice is not as long as the weight");
     assert!(available(), "thin::backward needs AVX2 + FMA");
     if k == 0 || n == 0 || m == 0 {
         return;
