@@ -40,6 +40,7 @@ use super::model::Params;
 use crate::checkpoint::{to_device, to_host};
 use crate::error::{Error, Result};
 use crate::nn::cpu::adam::adam_apply;
+use crate::nn::cpu::buf::AlignedBuf;
 use crate::nn::cpu::math::{silu_backward, silu_into as silu};
 use crate::nn::cpu::strided::{Mat, matmul};
 use crate::nn::cpu::thin::{self, Tiled, Update};
@@ -153,9 +154,9 @@ enum Sink<'a> {
 #[derive(Debug, Clone)]
 struct TiledLayer {
     layout: Tiled,
-    w: Vec<f32>,
-    wm: Vec<f32>,
-    wv: Vec<f32>,
+    w: AlignedBuf,
+    wm: AlignedBuf,
+    wv: AlignedBuf,
     b: Vec<f32>,
     bm: Vec<f32>,
     bv: Vec<f32>,

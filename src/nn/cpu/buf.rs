@@ -74,6 +74,20 @@ impl AlignedBuf {
     }
 }
 
+impl std::ops::Deref for AlignedBuf {
+    type Target = [f32];
+
+    fn deref(&self) -> &[f32] {
+        self.as_slice()
+    }
+}
+
+impl std::ops::DerefMut for AlignedBuf {
+    fn deref_mut(&mut self) -> &mut [f32] {
+        self.as_mut_slice()
+    }
+}
+
 impl Default for AlignedBuf {
     fn default() -> Self {
         Self::zeros(0)

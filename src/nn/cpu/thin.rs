@@ -16,10 +16,14 @@
 //!   are prefetched;
 //! - the backward walks the weight once, a block of rows per task: for each tile it computes
 //!   the tile's share of `dX` (6 rows x 16 batch rows of accumulators, from the weight as it
-//!   was), then `dW` of 6 rows x 16 columns in registers, hands those 96 gradients straight to
-//!   the update (Adam in place, or a copy), and prefetches the next tile of the weight and of
-//!   each moment: the weight and its moments cross the memory bus once a step, the gradient
-//!   never.
+//!   was), then `dW` of 6 rows x 16 columns in registers, and hands those 96 gradients straight
+//!   to the update (Adam in place, or a copy): the weight and its moments cross the memory bus
+//!   once a step, the gradient never. Its three streams come in through the hardware
+//!   prefetcher alone: software prefetches of the next tile made it 1.03-1.09x as long on a
+//!   2-core Zen 3 (every layer shape of the released decoder, in-process A/B).
+//!
+//! Weights and moments are held in [`AlignedBuf`]s ([`Tiled::tile`]): lines never straddled,
+//! and huge pages, across whose 4 KiB boundaries the hardware prefetcher keeps streaming.
 //!
 //! Every task runs with denormals flushed to zero ([`super::isa::denormals_flushed`]): the
 //! gradients of saturated SiLU units fall below `f32::MIN_POSITIVE` by the thousand in a
@@ -33,6 +37,7 @@ use rayon::prelude::*;
 use std::arch::x86_64::*;
 
 use super::adam::{AdamLanes, adam_lanes};
+use super::buf::AlignedBuf;
 use super::isa::denormals_flushed;
 
 /// Whether this CPU runs these kernels (AVX2 + FMA).
@@ -87,13 +92,18 @@ impl Tiled {
         kb * self.tiles() * TW + j / TW * rb * TW + (i - kb) * TW + j % TW
     }
 
-    /// A row-major `[k, n]` weight, tiled.
+    /// A row-major `[k, n]` weight, tiled, in a buffer aligned to cache lines (so that no
+    /// tile row straddles two) and, from 2 MiB, on huge pages where the system grants them:
+    /// a pass streams tens of megabytes, and by all signs the 4 KiB page boundaries (a TLB
+    /// miss each, and where the hardware prefetcher stops) are what held it back. On a
+    /// 2-core Zen 3 the widest layer's backward with Adam runs in 0.68-0.83 of its time from
+    /// `Vec`s (in-process A/B).
     ///
     /// # Panics
     /// When `w` is not `k x n`.
-    pub fn tile(&self, w: &[f32]) -> Vec<f32> {
+    pub fn tile(&self, w: &[f32]) -> AlignedBuf {
         assert_eq!(w.len(), self.k * self.n, "Tiled::tile: {} values for [{}, {}]", w.len(), self.k, self.n);
-        let mut out = vec![0.0f32; self.len()];
+        let mut out = AlignedBuf::zeros(self.len());
         self.runs(|row_major, tiled, len| out[tiled..tiled + len].copy_from_slice(&w[row_major..row_major + len]));
         out
     }
@@ -151,21 +161,39 @@ pub fn forward(x: &[f32], m: usize, w: &[f32], layout: Tiled, bias: &[f32], y: &
         return;
     }
     let tiles = layout.tiles();
-    let tasks = if parallel(m, k, n) { rayon::current_num_threads().min(tiles) } else { 1 };
+    let par = parallel(m, k, n);
+    // x transposed once for every task (each column task needs all of it; transposed by each,
+    // the forward took 1.01-1.05x as long): xt[i * m + r] = x[r, i], built block by block.
+    let mut xt = vec![0.0f32; k * m];
+    let transpose = |(b, xt): (usize, &mut [f32])| {
+        let kb = b * KC;
+        for r in 0..m {
+            for (i, v) in x[r * k + kb..r * k + kb + xt.len() / m].iter().enumerate() {
+                xt[i * m + r] = *v;
+            }
+        }
+    };
+    if par {
+        xt.par_chunks_mut(KC * m).enumerate().for_each(transpose);
+    } else {
+        xt.chunks_mut(KC * m).enumerate().for_each(transpose);
+    }
+    let tasks = if par { rayon::current_num_threads().min(tiles) } else { 1 };
     let per = tiles.div_ceil(tasks);
     let yp = Shared(y.as_mut_ptr());
+    let xt = &xt;
     (0..tiles.div_ceil(per)).into_par_iter().for_each(|t| {
         let (p0, p1) = (t * per, ((t + 1) * per).min(tiles));
         // SAFETY: AVX2 + FMA checked above; task t writes only columns 16 p0..min(16 p1, n) of
-        // y (m x n, checked above) and reads x, w and bias within their checked lengths.
-        denormals_flushed(|| unsafe { forward_tiles(x, m, w, layout, bias, { yp }.0, p0, p1) })
+        // y (m x n, checked above) and reads xt, w and bias within their checked lengths.
+        denormals_flushed(|| unsafe { forward_tiles(xt, m, w, layout, bias, { yp }.0, p0, p1) })
     });
 }
 
-/// Tiles `p0..p1` (columns `16 p0..16 p1`) of [`forward`].
+/// Tiles `p0..p1` (columns `16 p0..16 p1`) of [`forward`], from `x` transposed (`xt` `[k][m]`).
 #[target_feature(enable = "avx2,fma")]
 #[allow(clippy::too_many_arguments)]
-unsafe fn forward_tiles(x: &[f32], m: usize, w: &[f32], layout: Tiled, bias: &[f32], y: *mut f32, p0: usize, p1: usize) {
+unsafe fn forward_tiles(xt: &[f32], m: usize, w: &[f32], layout: Tiled, bias: &[f32], y: *mut f32, p0: usize, p1: usize) {
     let Tiled { k, n } = layout;
     let tiles = layout.tiles();
     // The task's columns accumulate here, 16 per tile: [p1 - p0][m][16], in L2 (y itself has
@@ -180,17 +208,10 @@ unsafe fn forward_tiles(x: &[f32], m: usize, w: &[f32], layout: Tiled, bias: &[f
             }
         }
     }
-    // The block's rows of x, transposed: xt[i * m + r] = x[r, kb + i].
-    let mut xt = vec![0.0f32; KC * m];
     let wp = w.as_ptr();
     // SAFETY: the caller's contract: every offset is inside its operand, the CPU has AVX2 + FMA.
     unsafe {
         for (kb, rb) in layout.blocks() {
-            for r in 0..m {
-                for i in 0..rb {
-                    xt[i * m + r] = x[r * k + kb + i];
-                }
-            }
             let block = kb * tiles * TW;
             for p in p0..p1 {
                 let tile = wp.add(block + p * rb * TW);
@@ -204,7 +225,7 @@ unsafe fn forward_tiles(x: &[f32], m: usize, w: &[f32], layout: Tiled, bias: &[f
                     None
                 };
                 let out = acc.as_mut_ptr().add((p - p0) * m * TW);
-                forward_tile_rows(xt.as_ptr(), m, tile, rb, out, ahead);
+                forward_tile_rows(xt.as_ptr().add(kb * m), m, tile, rb, out, ahead);
             }
         }
         for (t, a) in acc.chunks_exact(m * TW).enumerate() {
@@ -224,16 +245,14 @@ unsafe fn forward_tiles(x: &[f32], m: usize, w: &[f32], layout: Tiled, bias: &[f
 unsafe fn forward_tile_rows(xt: *const f32, m: usize, tile: *const f32, rb: usize, out: *mut f32, ahead: Option<*const f32>) {
     // SAFETY: the caller's contract: every offset is inside its operand, the CPU has AVX2 + FMA.
     unsafe {
-        let groups = m.div_ceil(RG);
-        let mut r = 0;
-        let mut g = 0;
-        while r < m {
+        let groups = row_groups(m).count();
+        for (g, (r, rows)) in row_groups(m).enumerate() {
             if let Some(a) = ahead {
                 for l in rb * g / groups..rb * (g + 1) / groups {
                     _mm_prefetch::<_MM_HINT_T0>(a.add(l * TW).cast());
                 }
             }
-            match m - r {
+            match rows {
                 1 => forward_tile::<1>(xt, m, tile, rb, out, r),
                 2 => forward_tile::<2>(xt, m, tile, rb, out, r),
                 3 => forward_tile::<3>(xt, m, tile, rb, out, r),
@@ -241,10 +260,24 @@ unsafe fn forward_tile_rows(xt: *const f32, m: usize, tile: *const f32, rb: usiz
                 5 => forward_tile::<5>(xt, m, tile, rb, out, r),
                 _ => forward_tile::<RG>(xt, m, tile, rb, out, r),
             }
-            r += RG.min(m - r);
-            g += 1;
         }
     }
+}
+
+/// The forward's groups of batch rows `(first, rows)`: [`RG`] at a time, but the last 7 or 8 as
+/// 4 + 3 or 4 + 4: a group of `R` rows has `2 R` independent accumulators, and below 8 the
+/// FMA latency (4 cycles, 2 a cycle) leaves the core waiting, so a last group of 2 takes as
+/// long as one of 4 (32 rows: 6 x 4 + 4 x 2 instead of 6 x 5 + 2, the forward 1-2 % faster).
+fn row_groups(m: usize) -> impl Iterator<Item = (usize, usize)> {
+    let mut r = 0;
+    std::iter::from_fn(move || {
+        let left = m - r;
+        let rows = if left == 7 || left == 8 { 4 } else { left.min(RG) };
+        (left > 0).then(|| {
+            r += rows;
+            (r - rows, rows)
+        })
+    })
 }
 
 /// `out[r..r + R, 0..16] += x[r..r + R, block] · tile`.
@@ -401,24 +434,6 @@ unsafe fn backward_block(c: &Ctx, kb: usize, rb: usize, w: *mut f32, dx: *mut f3
             while i < rb {
                 let ri = RG.min(rb - i);
                 let at = off + i * TW;
-                // The same rows of the next tile (past the block's last tile: the next block's
-                // first), from memory while this group computes.
-                let next = at + rb * TW;
-                if next + ri * TW <= layout.len() {
-                    let ahead = |p: *mut f32| {
-                        for l in 0..ri {
-                            _mm_prefetch::<_MM_HINT_T0>(p.add(next + l * TW).cast_const().cast());
-                        }
-                    };
-                    ahead(w);
-                    match target {
-                        Target::Adam { first, second, .. } => {
-                            ahead(first);
-                            ahead(second);
-                        }
-                        Target::Store(g) => ahead(g),
-                    }
-                }
                 let wt = w.add(at);
                 if i < dx_here {
                     let rows = ri.min(dx_here - i);
