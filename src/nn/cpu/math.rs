@@ -462,7 +462,7 @@ fn map2(z: &[f32], out: &mut [f32], backward: bool) {
     #[cfg(target_arch = "x86_64")]
     if super::isa::avx2() {
         // SAFETY: the CPU has AVX2 and FMA (checked above).
-        unsafe { map2_avx2(z, out, backward) };
+        unsafe { silu_avx2::map2(z, out, backward) };
         return;
     }
     map2_scalar(z, out, backward)
@@ -476,12 +476,57 @@ fn map2_scalar(z: &[f32], out: &mut [f32], backward: bool) {
     }
 }
 
-/// [`map2_scalar`] compiled for AVX2 + FMA, for the compiler to vectorise
-/// (`math::exp`'s `mul_add`s are fused either way: the same results).
+/// 8 lanes of [`map2`]'s scalar loop, written out: left to the compiler, the scalar loop's
+/// `exp` kept its float-to-int conversions (saturating in Rust) lane by lane, and SiLU took
+/// ~4.6 % of a training step (`perf`, released decoder on a Zen 3).
 #[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2,fma")]
-unsafe fn map2_avx2(z: &[f32], out: &mut [f32], backward: bool) {
-    map2_scalar(z, out, backward)
+mod silu_avx2 {
+    use super::avx2 as vm;
+    use std::arch::x86_64::*;
+
+    /// The scalar loop's formulas on 8 lanes (no fused multiply-add where it has none; `exp`
+    /// is the vector twin of `math::exp`, the same bits).
+    #[inline]
+    #[target_feature(enable = "avx2,fma")]
+    fn lanes<const BACKWARD: bool>(zv: __m256, o: __m256) -> __m256 {
+        let one = _mm256_set1_ps(1.0);
+        let s = _mm256_div_ps(one, _mm256_add_ps(one, vm::exp(_mm256_sub_ps(_mm256_setzero_ps(), zv))));
+        if BACKWARD {
+            _mm256_mul_ps(o, _mm256_mul_ps(s, _mm256_add_ps(one, _mm256_mul_ps(zv, _mm256_sub_ps(one, s)))))
+        } else {
+            _mm256_mul_ps(zv, s)
+        }
+    }
+
+    #[inline]
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn run<const BACKWARD: bool>(z: &[f32], out: &mut [f32]) {
+        let n = z.len().min(out.len());
+        let body = n / 8 * 8;
+        let (zp, op) = (z.as_ptr(), out.as_mut_ptr());
+        // SAFETY: every access is inside z and out (full vectors below `body`).
+        unsafe {
+            for i in (0..body).step_by(8) {
+                let r = lanes::<BACKWARD>(_mm256_loadu_ps(zp.add(i)), _mm256_loadu_ps(op.add(i)));
+                _mm256_storeu_ps(op.add(i), r);
+            }
+        }
+        super::map2_scalar(&z[body..n], &mut out[body..n], BACKWARD);
+    }
+
+    /// # Safety
+    /// The CPU must have AVX2 and FMA; `z` and `out` have the same length.
+    #[target_feature(enable = "avx2,fma")]
+    pub unsafe fn map2(z: &[f32], out: &mut [f32], backward: bool) {
+        // SAFETY: the caller's contract.
+        unsafe {
+            if backward {
+                run::<true>(z, out)
+            } else {
+                run::<false>(z, out)
+            }
+        }
+    }
 }
 
 #[cfg(target_arch = "x86_64")]
@@ -625,6 +670,28 @@ mod tests {
                 // SAFETY: the CPU has AVX2 and FMA.
                 unsafe { avx2::act_slice(a, &mut v) };
                 check(&v, "avx2");
+            }
+        }
+    }
+
+    /// SiLU and its derivative (training's element-wise work) in 8 lanes: the scalar loop's bits.
+    #[test]
+    #[cfg(target_arch = "x86_64")]
+    fn avx2_silu_gives_the_scalar_bits() {
+        if !crate::nn::cpu::isa::avx2() {
+            eprintln!("skipped: this CPU has no AVX2 + FMA");
+            return;
+        }
+        // Odd length (the tail), the grid's extremes, and subnormal, huge and infinite inputs.
+        let z: Vec<f32> = grid().into_iter().chain([1e-40, -1e-40, 200.0, -200.0, f32::INFINITY, f32::NEG_INFINITY]).take(8011).collect();
+        let g: Vec<f32> = (0..z.len()).map(|i| ((i * 37 % 101) as f32 - 50.0) * 1e-3).collect();
+        for backward in [false, true] {
+            let (mut want, mut got) = (g.clone(), g.clone());
+            map2_scalar(&z, &mut want, backward);
+            // SAFETY: the CPU has AVX2 and FMA; same lengths.
+            unsafe { silu_avx2::map2(&z, &mut got, backward) };
+            for (i, (a, b)) in got.iter().zip(&want).enumerate() {
+                assert_eq!(a.to_bits(), b.to_bits(), "backward {backward}: silu at {}: {a} vs {b}", z[i]);
             }
         }
     }
