@@ -165,14 +165,7 @@ pub fn forward(x: &[f32], m: usize, w: &[f32], layout: Tiled, bias: &[f32], y: &
     // x transposed once for every task (each column task needs all of it; transposed by each,
     // the forward took 1.01-1.05x as long): xt[i * m + r] = x[r, i], built block by block.
     let mut xt = vec![0.0f32; k * m];
-    let transpose = |(b, xt): (usize, &mut [f32])| {
-        let kb = b * KC;
-        for r in 0..m {
-            for (i, v) in x[r * k + kb..r * k + kb + xt.len() / m].iter().enumerate() {
-                xt[i * m + r] = *v;
-            }
-        }
-    };
+    let transpose = |(b, xt): (usize, &mut [f32])| transpose_block(x, m, k, b * KC, xt);
     if par {
         xt.par_chunks_mut(KC * m).enumerate().for_each(transpose);
     } else {
@@ -188,6 +181,18 @@ pub fn forward(x: &[f32], m: usize, w: &[f32], layout: Tiled, bias: &[f32], y: &
         // y (m x n, checked above) and reads xt, w and bias within their checked lengths.
         denormals_flushed(|| unsafe { forward_tiles(xt, m, w, layout, bias, { yp }.0, p0, p1) })
     });
+}
+
+/// Columns `kb..kb + xt.len() / m` of `x` (`[m, k]`, row-major), transposed into `xt`:
+/// `xt[i * m + r] = x[r, kb + i]` (a block's rows of the weight meet the batch rows one
+/// broadcast at a time).
+fn transpose_block(x: &[f32], m: usize, k: usize, kb: usize, xt: &mut [f32]) {
+    let rb = xt.len() / m;
+    for r in 0..m {
+        for (i, v) in x[r * k + kb..r * k + kb + rb].iter().enumerate() {
+            xt[i * m + r] = *v;
+        }
+    }
 }
 
 /// Tiles `p0..p1` (columns `16 p0..16 p1`) of [`forward`], from `x` transposed (`xt` `[k][m]`).
@@ -267,7 +272,7 @@ unsafe fn forward_tile_rows(xt: *const f32, m: usize, tile: *const f32, rb: usiz
 /// The forward's groups of batch rows `(first, rows)`: [`RG`] at a time, but the last 7 or 8 as
 /// 4 + 3 or 4 + 4: a group of `R` rows has `2 R` independent accumulators, and below 8 the
 /// FMA latency (4 cycles, 2 a cycle) leaves the core waiting, so a last group of 2 takes as
-/// long as one of 4 (32 rows: 6 x 4 + 4 x 2 instead of 6 x 5 + 2, the forward 1-2 % faster).
+/// long as one of 4 (32 rows: 6 x 4 + 4 x 2 instead of 6 x 5 + 2, the forward 0-2 % faster).
 fn row_groups(m: usize) -> impl Iterator<Item = (usize, usize)> {
     let mut r = 0;
     std::iter::from_fn(move || {
@@ -414,13 +419,8 @@ unsafe fn backward_block(c: &Ctx, kb: usize, rb: usize, w: *mut f32, dx: *mut f3
     let Ctx { x, m, mp, layout, dyp, dyt, dx_rows } = *c;
     let k = layout.k;
     let tiles = layout.tiles();
-    // The block's rows of x, transposed: xt[i * m + r] = x[r, kb + i].
     let mut xt = vec![0.0f32; rb * m];
-    for r in 0..m {
-        for i in 0..rb {
-            xt[i * m + r] = x[r * k + kb + i];
-        }
-    }
+    transpose_block(x, m, k, kb, &mut xt);
     let dx_here = dx_rows.saturating_sub(kb).min(rb);
     // The block's input gradient, transposed: [rb][mp], summed over the tiles.
     let mut dxt = vec![0.0f32; dx_here * mp];
